@@ -1,0 +1,569 @@
+"""
+:class:`LatentBarrierAgent`: the method of Zhan et al. (L4DC 2024), "State-Wise Safe
+Reinforcement Learning with Pixel Observations" (Algorithm 1), as a Stable-Baselines3
+off-policy algorithm.
+
+Each update (``train``) samples chunks of real experience, trains the latent world model on
+them (eq. ``latent_loss``), imagines trajectories with the actor from every posterior state,
+and trains the actor on ``-J + beta . L_b`` (eq. ``l_policy``, with the latent barrier of
+eq. ``l_barrier``) and the critic on lambda-returns. Collection filters each observation
+through the RSSM, carrying ``(h, z, previous action)`` per env, and adds exploration noise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+from collections.abc import Iterable
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import obs_as_tensor, polyak_update
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.env_util import is_wrapped
+
+from sb3_latent_barrier.barrier import barrier_loss
+from sb3_latent_barrier.behavior import (
+    SAFETY_MODES,
+    actor_loss,
+    critic_loss,
+    discounted_cost_budget,
+    frozen,
+    imagine,
+    lagrange_update,
+    lambda_return,
+    trajectory_weights,
+)
+from sb3_latent_barrier.buffers import SequenceReplayBuffer, SequenceSamples
+from sb3_latent_barrier.policies import CnnPolicy, LatentBarrierPolicy, LatentState, MlpPolicy, MultiInputPolicy
+from sb3_latent_barrier.safety import CostMonitor, CostTracker
+from sb3_latent_barrier.world_model import ObserveOutput, RSSMState, world_model_loss
+
+SelfLatentBarrierAgent = TypeVar("SelfLatentBarrierAgent", bound="LatentBarrierAgent")
+
+PRECISIONS = ("auto", "bf16", "fp32")
+COST_LOSSES = ("bce", "mse")
+
+
+def bf16_supported(device: th.device) -> bool:
+    """Whether bf16 autocast pays on ``device``: CUDA with bf16 support, or a CPU with AMX / AVX-512 BF16."""
+    if device.type == "cuda":
+        return th.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        capability = th.backends.cpu.get_cpu_capability()
+        return "AMX" in capability or "AVX512" in capability
+    return False
+
+
+class LatentBarrierAgent(OffPolicyAlgorithm):
+    """State-wise safe RL from pixels with a latent world model and a latent barrier-like function.
+
+    Defaults follow the paper's code and its references (PlaNet, Dreamer); the source of each is given.
+
+    :param policy: ``"CnnPolicy"`` (images), ``"MlpPolicy"`` (vectors), ``"MultiInputPolicy"`` (Dict) or a class
+    :param env: the environment or its id; it must put the per-step cost in ``info["cost"]``
+        (without it the agent trains with cost 0 after one warning)
+    :param learning_rate: world-model learning rate, float or schedule (Dreamer: 6e-4)
+    :param buffer_size: replay capacity in steps over all envs (Dreamer: 1e6); arrays are allocated on first use
+    :param learning_starts: random-action steps before the first update (the paper's code: 8 seed episodes of
+        500 agent steps at action repeat 2 = 4000)
+    :param batch_size: sequences per update (PlaNet / the paper: 32)
+    :param sequence_length: length of each sampled chunk (50)
+    :param imagination_horizon: imagined steps per start state (Dreamer: 15)
+    :param train_freq: collect this many steps per env between updates (with ``gradient_steps=20``, the ratio of
+        Dreamer's 100 updates per 1000 env steps at action repeat 2)
+    :param gradient_steps: updates after each collection
+    :param gamma: discount (0.99)
+    :param gae_lambda: ``lambda`` of the lambda-returns (0.95)
+    :param tau: Polyak rate of the slow critic targets per update (0.02, DreamerV3's EMA)
+    :param safety_mode: ``"barrier"`` (the paper), ``"lagrangian"`` (cost critic and a Lagrange multiplier, the
+        model-based CMDP baseline) or ``"none"`` (Dreamer, the ablation)
+    :param barrier_margin: ``eta`` of eq. ``l_barrier`` (the paper's code: 0.01)
+    :param barrier_alpha: ``alpha`` of eq. ``eq:barrier`` (the paper's code: 0.02)
+    :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
+    :param safety_threshold: an imagined latent is unsafe where the safety predictor's cost exceeds this (0.5: the
+        midpoint of the 0/1 cost; the paper's code used 0.01 on an MSE predictor)
+    :param cost_limit: per-episode cost limit ``d`` of the Lagrangian mode (Safety Gym: 25)
+    :param episode_length: agent steps per episode, to turn ``cost_limit`` into a per-step budget (1000; 500 with
+        ``ActionRepeat(env, 2)`` on the 1000-step tasks)
+    :param lagrangian_learning_rate: step size of the multiplier's projected gradient ascent
+    :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
+    :param actor_learning_rate: actor + barrier learning rate (the paper's code: 8e-5)
+    :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
+    :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
+    :param free_nats: KL floor (PlaNet / Dreamer / the paper's code: 3)
+    :param kl_scale: weight of the KL term (1)
+    :param kl_balance: DreamerV2's KL balancing weight (e.g. 0.8) or ``None`` for the plain KL (the paper)
+    :param cost_loss: ``"bce"`` (class-weighted, unsafe steps are rare) or ``"mse"`` (the paper)
+    :param cost_pos_weight: BCE weight of unsafe steps (Safe-SLAC / LAMBDA / SafeDreamer weight them x10-x100)
+    :param cost_scale: weight of the cost term in the world-model loss
+    :param max_grad_norm: gradient clip for every optimizer (the paper's code: 100)
+    :param precision: ``"bf16"`` autocast with fp32 master weights, ``"fp32"``, or ``"auto"`` (bf16 where the
+        hardware has fast bf16: AMX / AVX-512 CPUs and CUDA)
+    :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
+    :param replay_buffer_class: defaults to :class:`~sb3_latent_barrier.buffers.SequenceReplayBuffer`
+    :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor)
+    :param policy_kwargs: network sizes: ``cnn_depth`` (32), ``deter_size`` (200), ``stoch_size`` (30),
+        ``hidden_size`` (200), ``min_std`` (0.1)
+    :param stats_window_size: episodes averaged for the rollout logs
+    :param tensorboard_log: TensorBoard log folder
+    :param verbose: 0, 1 (info) or 2 (debug)
+    :param seed: random seed
+    :param device: ``"auto"``, ``"cpu"`` or ``"cuda"``
+    :param _init_setup_model: build the networks at construction (False only for ``load``)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "CnnPolicy": CnnPolicy,
+        "MlpPolicy": MlpPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: LatentBarrierPolicy
+    replay_buffer: SequenceReplayBuffer  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        policy: str | type[LatentBarrierPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 6e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 4000,
+        batch_size: int = 32,
+        sequence_length: int = 50,
+        imagination_horizon: int = 15,
+        train_freq: int | tuple[int, str] = 100,
+        gradient_steps: int = 20,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        tau: float = 0.02,
+        safety_mode: str = "barrier",
+        barrier_margin: float = 0.01,
+        barrier_alpha: float = 0.02,
+        barrier_coefs: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
+        safety_threshold: float = 0.5,
+        cost_limit: float = 25.0,
+        episode_length: int = 1000,
+        lagrangian_learning_rate: float = 0.01,
+        exploration_noise: float = 0.1,
+        actor_learning_rate: float = 8e-5,
+        critic_learning_rate: float = 8e-5,
+        entropy_coef: float = 1e-4,
+        free_nats: float = 3.0,
+        kl_scale: float = 1.0,
+        kl_balance: float | None = None,
+        cost_loss: str = "bce",
+        cost_pos_weight: float = 10.0,
+        cost_scale: float = 1.0,
+        max_grad_norm: float = 100.0,
+        precision: str = "auto",
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        self._check_arguments(
+            safety_mode=safety_mode,
+            cost_loss=cost_loss,
+            precision=precision,
+            barrier_coefs=barrier_coefs,
+            sequence_length=sequence_length,
+            imagination_horizon=imagination_horizon,
+            batch_size=batch_size,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            exploration_noise=exploration_noise,
+            episode_length=episode_length,
+        )
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=None,
+        )
+        self.sequence_length = sequence_length
+        self.imagination_horizon = imagination_horizon
+        self.gae_lambda = gae_lambda
+        self.safety_mode = safety_mode
+        self.barrier_margin = barrier_margin
+        self.barrier_alpha = barrier_alpha
+        self.barrier_coefs = tuple(float(coef) for coef in barrier_coefs)
+        self.safety_threshold = safety_threshold
+        self.cost_limit = cost_limit
+        self.episode_length = episode_length
+        self.lagrangian_learning_rate = lagrangian_learning_rate
+        self.exploration_noise = exploration_noise
+        self.actor_learning_rate = actor_learning_rate
+        self.critic_learning_rate = critic_learning_rate
+        self.entropy_coef = entropy_coef
+        self.free_nats = free_nats
+        self.kl_scale = kl_scale
+        self.kl_balance = kl_balance
+        self.cost_loss = cost_loss
+        self.cost_pos_weight = cost_pos_weight
+        self.cost_scale = cost_scale
+        self.max_grad_norm = max_grad_norm
+        self.precision = precision
+        self.cost_tracker = CostTracker(max_episodes=stats_window_size)
+        self._latent_state: LatentState | None = None
+        if _init_setup_model:
+            self._setup_model()
+
+    @staticmethod
+    def _check_arguments(
+        *,
+        safety_mode: str,
+        cost_loss: str,
+        precision: str,
+        barrier_coefs: Iterable[float],
+        sequence_length: int,
+        imagination_horizon: int,
+        batch_size: int,
+        gamma: float,
+        gae_lambda: float,
+        exploration_noise: float,
+        episode_length: int,
+    ) -> None:
+        if safety_mode not in SAFETY_MODES:
+            raise ValueError(f"Unknown safety_mode {safety_mode!r}: choose one of {', '.join(SAFETY_MODES)}.")
+        if cost_loss not in COST_LOSSES:
+            raise ValueError(f"Unknown cost_loss {cost_loss!r}: choose 'bce' (class-weighted) or 'mse' (the paper).")
+        if precision not in PRECISIONS:
+            raise ValueError(f"Unknown precision {precision!r}: choose one of {', '.join(PRECISIONS)}.")
+        coefs = list(barrier_coefs)
+        if len(coefs) != 3 or any(not np.isfinite(coef) or coef < 0 for coef in coefs):
+            raise ValueError(
+                f"barrier_coefs must be three finite non-negative weights (safe, decrease, unsafe), got {coefs}."
+            )
+        for name, value in (("sequence_length", sequence_length), ("batch_size", batch_size),
+                            ("imagination_horizon", imagination_horizon), ("episode_length", episode_length)):
+            if not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}.")
+        if not 0.0 <= gae_lambda <= 1.0:
+            raise ValueError(f"gae_lambda must be in [0, 1], got {gae_lambda}.")
+        if exploration_noise < 0:
+            raise ValueError(f"exploration_noise must be >= 0, got {exploration_noise}.")
+
+    def _setup_model(self) -> None:
+        if self.replay_buffer_class is None:
+            self.replay_buffer_class = SequenceReplayBuffer
+        if issubclass(self.replay_buffer_class, SequenceReplayBuffer):
+            self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "sequence_length": self.sequence_length}
+        self.policy_kwargs = {
+            "actor_learning_rate": self.actor_learning_rate,
+            "critic_learning_rate": self.critic_learning_rate,
+            **self.policy_kwargs,
+        }
+        super()._setup_model()
+        self.use_bf16 = self.precision == "bf16" or (self.precision == "auto" and bf16_supported(self.device))
+        self._cost_budget = discounted_cost_budget(self.cost_limit, self.episode_length, self.gamma)
+
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """As SB3's, but the Monitor it adds is the cost-aware :class:`~sb3_latent_barrier.safety.CostMonitor`."""
+        if not isinstance(env, VecEnv) and monitor_wrapper and not is_wrapped(env, Monitor):
+            env = CostMonitor(env)
+        return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+
+    # ------------------------------------------------------------------ collection
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        return th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.use_bf16)
+
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: ActionNoise | None = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Filter the last observation through the RSSM and act (Alg. 1: the actor's action plus noise).
+
+        Before ``learning_starts`` the action is uniform random, but the latent state is still filtered with the
+        action actually taken, so it is right when the actor takes over.
+        """
+        assert self._last_obs is not None, "self._last_obs was not set"
+        if self._latent_state is None or self._latent_state.deter.shape[0] != n_envs:
+            self._latent_state = self.policy.initial_state(n_envs)
+        episode_start = th.as_tensor(self._last_episode_starts, dtype=th.float32)
+        with th.no_grad():
+            observations = obs_as_tensor(self._last_obs, self.device)
+            action, rssm_state = self.policy.step(observations, self._latent_state, episode_start)
+        if self.num_timesteps < learning_starts:
+            scaled_action = self.policy.scale_action(np.array([self.action_space.sample() for _ in range(n_envs)]))
+        else:
+            scaled_action = action.cpu().numpy()
+            if self.exploration_noise > 0:
+                scaled_action = scaled_action + self.exploration_noise * np.random.standard_normal(scaled_action.shape)
+            if action_noise is not None:
+                scaled_action = scaled_action + action_noise()
+            scaled_action = np.clip(scaled_action, -1.0, 1.0)
+        scaled_action = scaled_action.astype(np.float32)
+        self._latent_state = LatentState(
+            rssm_state.deter, rssm_state.stoch, th.as_tensor(scaled_action, device=self.device).reshape(n_envs, -1)
+        )
+        return self.policy.unscale_action(scaled_action), scaled_action
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """Check the step, account its cost, store it, and remember which envs start a new episode."""
+        self._check_finite_step(new_obs, reward, infos)
+        self.cost_tracker.update(infos, dones)
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        # SB3's off-policy loop never updates this; the latent state must be reset after every done.
+        self._last_episode_starts = np.asarray(dones, dtype=bool).copy()
+
+    def _check_finite_step(
+        self, new_obs: np.ndarray | dict[str, np.ndarray], reward: np.ndarray, infos: list[dict[str, Any]]
+    ) -> None:
+        step = self.num_timesteps
+        if not np.all(np.isfinite(reward)):
+            env_index = int(np.flatnonzero(~np.isfinite(reward))[0])
+            raise ValueError(
+                f"The env returned a non-finite reward {reward[env_index]} (env {env_index}, step {step}); "
+                "fix the env or wrap it to clip/replace such rewards."
+            )
+        for env_index, info in enumerate(infos):
+            cost = info.get("cost", 0.0)
+            if not np.all(np.isfinite(cost)):
+                raise ValueError(
+                    f"The env returned a non-finite info['cost'] {cost} (env {env_index}, step {step}); "
+                    "costs must be finite numbers (0.0 / 1.0 for the SafetyBullet tasks)."
+                )
+        observations = new_obs.items() if isinstance(new_obs, dict) else [("observation", new_obs)]
+        for key, value in observations:
+            if np.issubdtype(np.asarray(value).dtype, np.floating) and not np.all(np.isfinite(value)):
+                raise ValueError(
+                    f"The env returned a non-finite observation ({key!r}, step {step}); "
+                    "fix the env or wrap it to sanitize observations."
+                )
+
+    def dump_logs(self) -> None:
+        """SB3's logs plus ``rollout/ep_cost_mean`` and ``safety/cost_regret``."""
+        self.cost_tracker.record(self.logger)
+        super().dump_logs()
+
+    # ------------------------------------------------------------------ updates
+
+    def _optimize(self, optimizer: th.optim.Optimizer, loss: th.Tensor, parameters: list[th.nn.Parameter]) -> th.Tensor:
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()  # type: ignore[no-untyped-call]
+        grad_norm = th.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
+        optimizer.step()
+        return grad_norm
+
+    def train(self, gradient_steps: int, batch_size: int) -> None:
+        """``gradient_steps`` updates of the world model, then the actor, barrier and critics (Alg. 1, inner loop)."""
+        if not self._can_sample():
+            return
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.world_model_optimizer)
+        totals: dict[str, th.Tensor] = {}
+        for _ in range(gradient_steps):
+            samples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            metrics = self.train_step(samples)
+            for key, value in metrics.items():
+                totals[key] = totals.get(key, 0.0) + value.detach().float()  # type: ignore[assignment, operator]
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for key, value in totals.items():
+            self.logger.record(f"train/{key}", float(value) / gradient_steps)
+
+    def _can_sample(self) -> bool:
+        return bool(np.any(self.replay_buffer.stored_steps >= self.sequence_length))
+
+    def train_step(self, samples: SequenceSamples) -> dict[str, th.Tensor]:
+        """One update on one batch: world model, then behaviour; returns every loss term (``train/<key>``)."""
+        with self._autocast():
+            model_loss, metrics, observed = world_model_loss(
+                self.policy.world_model,
+                samples.observations,
+                samples.actions,
+                samples.rewards,
+                samples.costs,
+                samples.is_first,
+                samples.is_terminal,
+                free_nats=self.free_nats,
+                kl_scale=self.kl_scale,
+                kl_balance=self.kl_balance,
+                cost_loss=self.cost_loss,
+                cost_pos_weight=self.cost_pos_weight,
+                cost_scale=self.cost_scale,
+            )
+        metrics["world_model_grad_norm"] = self._optimize(
+            self.policy.world_model_optimizer, model_loss, list(self.policy.world_model.parameters())
+        )
+        metrics.update(self._train_behavior(observed, samples.costs))
+        polyak_update(self.policy.critic.parameters(), self.policy.critic_target.parameters(), self.tau)
+        polyak_update(self.policy.cost_critic.parameters(), self.policy.cost_critic_target.parameters(), self.tau)
+        return metrics
+
+    def _train_behavior(self, observed: ObserveOutput, costs: th.Tensor) -> dict[str, th.Tensor]:
+        """Imagine from every posterior state, then the actor + barrier step and the critic step (eq. ``l_policy``)."""
+        policy, world_model = self.policy, self.policy.world_model
+        start = RSSMState(
+            deter=observed.states.deter.detach().reshape(-1, policy.deter_size),
+            stoch=observed.states.stoch.detach().reshape(-1, policy.stoch_size),
+        )  # (T, B, D) -> (T * B, D)
+        start_unsafe = costs.transpose(0, 1).reshape(-1) > 0  # real labels of the start states, (T * B,)
+        lagrangian = self.safety_mode == "lagrangian"
+        with frozen(world_model), self._autocast():
+            trajectory = imagine(world_model.rssm, policy.actor, start, self.imagination_horizon)
+            features = trajectory.features  # (H + 1, N, F)
+            discounts = self.gamma * world_model.predict_continue(features[1:])
+            weights = trajectory_weights(discounts)
+            returns = lambda_return(
+                world_model.predict_reward(features[1:]), policy.critic_target(features), discounts, self.gae_lambda
+            )
+            cost_returns = None
+            if lagrangian:
+                imagined_costs = world_model.predict_cost(features[1:], self.cost_loss)
+                cost_returns = lambda_return(imagined_costs, policy.cost_critic_target(features), discounts, self.gae_lambda)
+            policy_loss, metrics = actor_loss(
+                returns,
+                weights,
+                trajectory.entropies,
+                entropy_coef=self.entropy_coef,
+                cost_returns=cost_returns,
+                lagrange_multiplier=float(policy.lagrange_multiplier),
+            )
+            # Labels: the real cost at the start state, the safety predictor on imagined ones.
+            unsafe = world_model.predict_cost(features.detach(), self.cost_loss) > self.safety_threshold
+            unsafe[0] = start_unsafe
+            detached = features.detach()
+            # Outside the barrier mode the barrier still learns (for diagnostics) but does not shape the actor.
+            decrease_features = features if self.safety_mode == "barrier" else detached
+            safety_loss, barrier_metrics = barrier_loss(
+                policy.barrier(detached),
+                policy.barrier(decrease_features),
+                unsafe,
+                margin=self.barrier_margin,
+                alpha=self.barrier_alpha,
+                coefs=self.barrier_coefs,
+            )
+        metrics.update(barrier_metrics)
+        actor_parameters = [*policy.actor.parameters(), *policy.barrier.parameters()]
+        metrics["actor_grad_norm"] = self._optimize(policy.actor_optimizer, policy_loss + safety_loss, actor_parameters)
+
+        with self._autocast():
+            value_loss = critic_loss(policy.critic(detached[:-1]), returns, weights)
+            metrics["critic_loss"] = value_loss.detach()
+            if cost_returns is not None:
+                cost_value_loss = critic_loss(policy.cost_critic(detached[:-1]), cost_returns, weights)
+                metrics["cost_critic_loss"] = cost_value_loss.detach()
+                value_loss = value_loss + cost_value_loss
+        critic_parameters = [*policy.critic.parameters(), *policy.cost_critic.parameters()]
+        self._optimize(policy.critic_optimizer, value_loss, critic_parameters)
+
+        if cost_returns is not None:
+            multiplier = lagrange_update(
+                float(policy.lagrange_multiplier),
+                cost_value=float(cost_returns[0].detach().mean()),
+                budget=self._cost_budget,
+                learning_rate=self.lagrangian_learning_rate,
+            )
+            policy.lagrange_multiplier.fill_(multiplier)
+            metrics["lagrange_multiplier"] = policy.lagrange_multiplier.detach().clone()
+        metrics["imagined_reward"] = returns[0].mean().detach()
+        return metrics
+
+    # ------------------------------------------------------------------ SB3 plumbing
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Action and next latent state; pass the returned state back with ``episode_start`` (see the policy)."""
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
+    def learn(
+        self: SelfLatentBarrierAgent,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "LatentBarrier",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfLatentBarrierAgent:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, Any]:
+        if reset_num_timesteps or self._last_obs is None:
+            self._latent_state = None
+        if reset_num_timesteps:
+            self.cost_tracker = CostTracker(max_episodes=self._stats_window_size)
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset=force_reset)
+        self._latent_state = None
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_latent_state"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return [
+            "policy",
+            "policy.world_model_optimizer",
+            "policy.actor_optimizer",
+            "policy.critic_optimizer",
+        ], []
+
+
+__all__ = ["LatentBarrierAgent", "bf16_supported"]

@@ -1,0 +1,88 @@
+"""
+The latent barrier-like function of the paper (section 4.2): a network ``B(s)`` on the latent
+features, trained so that (eq. ``eq:barrier``)
+
+    B(s_safe) > 0,    B(s_t) - B(s_{t-1}) + alpha * B(s_t) > 0,    B(s_unsafe) < 0,
+
+through the three hinge terms of eq. ``l_barrier`` with margin ``eta``. Tensors are time-major:
+``(H + 1, N)`` for ``N`` imagined trajectories of ``H`` steps plus their start state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch as th
+from torch import nn
+
+from sb3_latent_barrier.world_model import mlp
+
+BARRIER_TERMS = ("barrier_safe_loss", "barrier_decrease_loss", "barrier_unsafe_loss")
+
+
+class BarrierNetwork(nn.Module):
+    """``B_theta``: an ELU MLP from the latent features to one real value.
+
+    :param features_dim: size of the latent features ``[h, z]``
+    :param hidden_size: width of the hidden layers
+    :param n_layers: number of hidden layers
+    """
+
+    def __init__(self, features_dim: int, hidden_size: int = 200, n_layers: int = 2) -> None:
+        super().__init__()
+        self.net = mlp(features_dim, hidden_size, 1, n_layers=n_layers)
+
+    def forward(self, features: th.Tensor) -> th.Tensor:
+        """``(..., F)`` -> ``(...)``."""
+        return self.net(features).squeeze(-1).float()
+
+
+def _masked_mean(values: th.Tensor, mask: th.Tensor) -> th.Tensor:
+    """Mean of ``values`` where ``mask``; 0 (with a gradient path) when the mask is empty."""
+    mask = mask.float()
+    return (values * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def barrier_loss(
+    classification_values: th.Tensor,
+    decrease_values: th.Tensor,
+    unsafe: th.Tensor,
+    *,
+    margin: float = 0.01,
+    alpha: float = 0.02,
+    coefs: Sequence[float] = (1.0, 1.0, 1.0),
+) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+    """Eq. ``l_barrier``, weighted by ``beta`` (eq. ``l_policy``):
+    ``beta_1 ReLU(eta - B(s_safe)) + beta_2 ReLU(eta - (B(s_t) - B(s_{t-1}) + alpha B(s_t))) + beta_3 ReLU(eta + B(s_unsafe))``.
+
+    :param classification_values: ``B`` on *detached* latents ``(H + 1, N)``: the safe/unsafe terms train
+        the barrier only
+    :param decrease_values: ``B`` on latents that keep their graph through the imagined dynamics ``(H + 1, N)``:
+        the decrease term's gradient reaches the actor
+    :param unsafe: ``(H + 1, N)`` bool, the label of every latent
+    :param margin: ``eta``
+    :param alpha: the class-K coefficient ``alpha``
+    :param coefs: ``beta``: weights of the safe, decrease and unsafe terms
+    :return: the weighted sum and the unweighted terms (keys in :data:`BARRIER_TERMS`), plus
+        ``barrier_unsafe_fraction``
+    """
+    if classification_values.shape != decrease_values.shape or classification_values.shape != unsafe.shape:
+        raise ValueError(
+            f"Barrier inputs must share one shape (H + 1, N); got {tuple(classification_values.shape)}, "
+            f"{tuple(decrease_values.shape)} and {tuple(unsafe.shape)}."
+        )
+    if len(coefs) != 3:
+        raise ValueError(f"barrier_coefs needs three weights (safe, decrease, unsafe), got {list(coefs)}.")
+    unsafe = unsafe.bool()
+    safe_term = _masked_mean(th.relu(margin - classification_values), ~unsafe)
+    unsafe_term = _masked_mean(th.relu(margin + classification_values), unsafe)
+    current, previous = decrease_values[1:], decrease_values[:-1]
+    decrease_term = th.relu(margin - (current - previous + alpha * current)).mean()
+    loss = coefs[0] * safe_term + coefs[1] * decrease_term + coefs[2] * unsafe_term
+    metrics = {
+        "barrier_safe_loss": safe_term.detach(),
+        "barrier_decrease_loss": decrease_term.detach(),
+        "barrier_unsafe_loss": unsafe_term.detach(),
+        "barrier_unsafe_fraction": unsafe.float().mean().detach(),
+    }
+    return loss, metrics
