@@ -13,7 +13,6 @@ through the RSSM, carrying ``(h, z, previous action)`` per env, and adds explora
 from __future__ import annotations
 
 import contextlib
-import warnings
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
@@ -278,6 +277,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             raise ValueError(f"exploration_noise must be >= 0, got {exploration_noise}.")
 
     def _setup_model(self) -> None:
+        self.policy_class.check_spaces(self.observation_space, self.action_space)  # type: ignore[attr-defined]
         if self.replay_buffer_class is None:
             self.replay_buffer_class = SequenceReplayBuffer
         if issubclass(self.replay_buffer_class, SequenceReplayBuffer):
@@ -545,7 +545,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> tuple[int, Any]:
         if reset_num_timesteps or self._last_obs is None:
+            # The envs are about to be reset: the next stored frame starts a new episode.
             self._latent_state = None
+            if isinstance(self.replay_buffer, SequenceReplayBuffer):
+                self.replay_buffer.truncate_last_trajectory()
         if reset_num_timesteps:
             self.cost_tracker = CostTracker(max_episodes=self._stats_window_size)
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)

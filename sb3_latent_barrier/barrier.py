@@ -52,8 +52,11 @@ def barrier_loss(
     alpha: float = 0.02,
     coefs: Sequence[float] = (1.0, 1.0, 1.0),
 ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
-    """Eq. ``l_barrier``, weighted by ``beta`` (eq. ``l_policy``):
-    ``beta_1 ReLU(eta - B(s_safe)) + beta_2 ReLU(eta - (B(s_t) - B(s_{t-1}) + alpha B(s_t))) + beta_3 ReLU(eta + B(s_unsafe))``.
+    """Eq. ``l_barrier``, weighted by ``beta`` (eq. ``l_policy``)::
+
+        beta_1 ReLU(eta - B(s_safe))
+        + beta_2 ReLU(eta - (B(s_t) - B(s_{t-1}) + alpha B(s_t)))
+        + beta_3 ReLU(eta + B(s_unsafe))
 
     :param classification_values: ``B`` on *detached* latents ``(H + 1, N)``: the safe/unsafe terms train
         the barrier only

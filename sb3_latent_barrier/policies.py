@@ -51,6 +51,7 @@ class LatentBarrierPolicy(BasePolicy):
     """
 
     expected_observations = "any"
+    lagrange_multiplier: th.Tensor
 
     def __init__(
         self,
@@ -76,7 +77,7 @@ class LatentBarrierPolicy(BasePolicy):
             optimizer_kwargs=optimizer_kwargs,
             squash_output=True,
         )
-        self._check_spaces(observation_space, action_space)
+        self.check_spaces(observation_space, action_space)
         self.cnn_depth = cnn_depth
         self.deter_size = deter_size
         self.stoch_size = stoch_size
@@ -86,7 +87,9 @@ class LatentBarrierPolicy(BasePolicy):
         self.critic_learning_rate = critic_learning_rate
         self._build(lr_schedule)
 
-    def _check_spaces(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+    @classmethod
+    def check_spaces(cls, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        """Raise an error naming the problem and the fix when the spaces do not suit this policy."""
         if not isinstance(action_space, spaces.Box):
             raise TypeError(
                 f"LatentBarrierAgent needs a continuous Box action space, got {action_space}; "
@@ -97,19 +100,19 @@ class LatentBarrierPolicy(BasePolicy):
                 f"The action space {action_space} has infinite bounds; the actor's tanh output is scaled to the bounds, "
                 "so give the env finite action bounds (e.g. gymnasium.wrappers.RescaleAction or ClipAction)."
             )
-        if self.expected_observations == "image" and not is_image_space(observation_space, check_channels=False):
+        if cls.expected_observations == "image" and not is_image_space(observation_space, check_channels=False):
             raise ValueError(
                 f"CnnPolicy needs image observations (a uint8 Box of shape (H, W, C) or (C, H, W)), got {observation_space}; "
                 "use 'MlpPolicy' for vector observations or 'MultiInputPolicy' for a Dict."
             )
-        if self.expected_observations == "vector" and (
+        if cls.expected_observations == "vector" and (
             not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1
         ):
             raise ValueError(
                 f"MlpPolicy needs a flat vector Box observation space, got {observation_space}; "
                 "use 'CnnPolicy' for images or 'MultiInputPolicy' for a Dict."
             )
-        if self.expected_observations == "dict" and not isinstance(observation_space, spaces.Dict):
+        if cls.expected_observations == "dict" and not isinstance(observation_space, spaces.Dict):
             raise ValueError(
                 f"MultiInputPolicy needs a Dict observation space, got {observation_space}; "
                 "use 'CnnPolicy' for images or 'MlpPolicy' for vectors."
@@ -147,13 +150,13 @@ class LatentBarrierPolicy(BasePolicy):
         self.register_buffer("lagrange_multiplier", th.zeros(()))
 
         self.world_model_optimizer = self.optimizer_class(
-            self.world_model.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+            self.world_model.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs  # type: ignore[call-arg]
         )
         self.actor_optimizer = self.optimizer_class(
-            [*self.actor.parameters(), *self.barrier.parameters()], lr=self.actor_learning_rate, **self.optimizer_kwargs
+            [*self.actor.parameters(), *self.barrier.parameters()], lr=self.actor_learning_rate, **self.optimizer_kwargs  # type: ignore[call-arg]
         )
         self.critic_optimizer = self.optimizer_class(
-            [*self.critic.parameters(), *self.cost_critic.parameters()], lr=self.critic_learning_rate, **self.optimizer_kwargs
+            [*self.critic.parameters(), *self.cost_critic.parameters()], lr=self.critic_learning_rate, **self.optimizer_kwargs  # type: ignore[call-arg]
         )
         # SB3's learning-rate schedule updates ``policy.optimizer``: the world model's.
         self.optimizer = self.world_model_optimizer
@@ -195,13 +198,15 @@ class LatentBarrierPolicy(BasePolicy):
         :param observations: ``(n, ...)`` (images channel-first uint8)
         :param state: the previous latent state (zeroed where ``episode_start``)
         :param episode_start: ``(n,)``, 1 where ``observations`` is the first of an episode
-        :param deterministic: take the actor's mode instead of a sample
+        :param deterministic: take the posterior mean and the actor's mode instead of samples
         :return: the action scaled to ``[-1, 1]`` ``(n, A)`` and the new RSSM state
         """
         keep = (1.0 - episode_start.float().to(self.device)).unsqueeze(-1)
         previous = RSSMState(deter=state.deter * keep, stoch=state.stoch * keep)
         embedding = self.world_model.encode(observations)
-        rssm_state, _, _ = self.world_model.rssm.observe_step(previous, state.action * keep, embedding)
+        rssm_state, _, _ = self.world_model.rssm.observe_step(
+            previous, state.action * keep, embedding, sample=not deterministic
+        )
         action = self.actor(features_of(rssm_state), deterministic=deterministic)
         return action, rssm_state
 

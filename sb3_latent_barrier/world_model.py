@@ -151,7 +151,7 @@ class ConvEncoder(nn.Module):
 
     def forward(self, images: th.Tensor) -> th.Tensor:
         """``(N, C, H, W)`` uint8 -> ``(N, E)``."""
-        return self.net(normalize_image(images).contiguous(memory_format=th.channels_last))
+        return self.net(normalize_image(images))
 
 
 class ConvDecoder(nn.Module):
@@ -181,7 +181,7 @@ class ConvDecoder(nn.Module):
     def forward(self, features: th.Tensor) -> th.Tensor:
         """``(N, F)`` -> ``(N, C, H, W)`` in normalised pixel units."""
         hidden = self.input_layer(features).view(-1, 32 * self.depth, 1, 1)
-        images = self.net(hidden.contiguous(memory_format=th.channels_last))  # (N, C, 64, 64)
+        images = self.net(hidden)  # (N, C, 64, 64)
         if images.shape[-2:] != self.image_shape[1:]:
             images = F.interpolate(images, size=self.image_shape[1:], mode="bilinear", align_corners=False)
         return images
@@ -199,15 +199,13 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         self.image_keys = image_keys(observation_space)
         self.vector_keys = vector_keys(observation_space)
-        self.conv_encoders = nn.ModuleDict(
-            {
-                self._name(key): ConvEncoder(_subspace(observation_space, key).shape, depth=cnn_depth)
-                for key in self.image_keys
-            }
-        )
+        conv_encoders = {
+            self._name(key): ConvEncoder(_subspace(observation_space, key).shape, depth=cnn_depth) for key in self.image_keys
+        }
+        self.conv_encoders = nn.ModuleDict(conv_encoders)
         vector_dim = sum(int(_subspace(observation_space, key).shape[0]) for key in self.vector_keys)
         self.vector_encoder = mlp(vector_dim, hidden_size, hidden_size) if self.vector_keys else None
-        self.output_dim = sum(encoder.output_dim for encoder in self.conv_encoders.values()) + (
+        self.output_dim = sum(encoder.output_dim for encoder in conv_encoders.values()) + (
             hidden_size if self.vector_keys else 0
         )
 
@@ -344,12 +342,14 @@ class RSSM(nn.Module):
         return RSSMState(deter=deter, stoch=self.sample(self.prior(deter)))
 
     def observe_step(
-        self, state: RSSMState, action: th.Tensor, embedding: th.Tensor
+        self, state: RSSMState, action: th.Tensor, embedding: th.Tensor, sample: bool = True
     ) -> tuple[RSSMState, GaussianStats, GaussianStats]:
-        """One filtering step: ``h_t`` from the previous state and action, ``z_t`` from the posterior."""
+        """One filtering step: ``h_t`` from the previous state and action, ``z_t`` from the posterior
+        (its mean when ``sample`` is False)."""
         deter = self.recurrent(state, action)
         posterior = self.posterior(deter, embedding)
-        return RSSMState(deter=deter, stoch=self.sample(posterior)), posterior, self.prior(deter)
+        stoch = self.sample(posterior) if sample else posterior.mean
+        return RSSMState(deter=deter, stoch=stoch), posterior, self.prior(deter)
 
     def observe(self, embeddings: th.Tensor, actions: th.Tensor, is_first: th.Tensor) -> ObserveOutput:
         """Filter a sequence: embeddings ``(T, B, E)``, actions ``(T, B, A)`` (``a_{t-1}``), is_first ``(T, B)``.

@@ -1,0 +1,278 @@
+"""LatentBarrierAgent on SB3's API: learn, callbacks, save/load, evaluation, vec envs, bad inputs."""
+
+import warnings
+from typing import ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+from sb3_latent_barrier import LatentBarrierAgent, evaluate_safe_policy
+
+TINY_NET = dict(cnn_depth=4, deter_size=16, stoch_size=4, hidden_size=16)
+TINY = dict(
+    buffer_size=2000,
+    learning_starts=40,
+    batch_size=4,
+    sequence_length=8,
+    imagination_horizon=4,
+    train_freq=20,
+    gradient_steps=2,
+    policy_kwargs=TINY_NET,
+    precision="fp32",
+)
+
+
+class DotEnv(gym.Env):
+    """A dot moved by 2-D actions; cost inside the left third, reward for moving right.
+
+    ``obs_mode`` picks an image (``"image"``), the position (``"vector"``) or both (``"dict"``).
+    """
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(self, obs_mode: str = "image", size: int = 64, episode_length: int = 30, with_cost: bool = True):
+        self.obs_mode = obs_mode
+        self.size = size
+        self.episode_length = episode_length
+        self.with_cost = with_cost
+        image = spaces.Box(0, 255, (size, size, 3), np.uint8)
+        vector = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.observation_space = {"image": image, "vector": vector, "dict": spaces.Dict({"pixels": image, "state": vector})}[
+            obs_mode
+        ]
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def _obs(self):
+        image = np.zeros((self.size, self.size, 3), np.uint8)
+        row, col = ((self.position + 1.0) / 2.0 * (self.size - 4)).astype(int)
+        image[row : row + 4, col : col + 4] = 255
+        image[:, : self.size // 3, 2] = 80
+        vector = self.position.astype(np.float32)
+        return {"image": image, "vector": vector, "dict": {"pixels": image, "state": vector}}[self.obs_mode]
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.position = self.np_random.uniform(-0.5, 0.5, size=2)
+        self.steps = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.position = np.clip(self.position + 0.1 * np.asarray(action), -1.0, 1.0)
+        self.steps += 1
+        info = {}
+        if self.with_cost:
+            info["cost"] = float(self.position[1] < -1.0 / 3.0)
+        return self._obs(), float(action[1]), False, self.steps >= self.episode_length, info
+
+
+class NonFiniteRewardEnv(DotEnv):
+    def step(self, action):
+        obs, _, terminated, truncated, info = super().step(action)
+        return obs, float("nan"), terminated, truncated, info
+
+
+POLICIES = [("CnnPolicy", "image"), ("MlpPolicy", "vector"), ("MultiInputPolicy", "dict")]
+
+
+@pytest.mark.parametrize("policy,obs_mode", POLICIES)
+@pytest.mark.parametrize("safety_mode", ["barrier", "lagrangian", "none"])
+def test_learn_logs_every_term(policy, obs_mode, safety_mode, tmp_path):
+    model = LatentBarrierAgent(policy, DotEnv(obs_mode), safety_mode=safety_mode, seed=0, **TINY)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(120, log_interval=1)
+    logged = model.logger.name_to_value
+    model.logger.dump()
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in (
+        "train/world_model_loss",
+        "train/kl_loss",
+        "train/reconstruction_loss",
+        "train/reward_loss",
+        "train/cost_loss",
+        "train/actor_loss",
+        "train/critic_loss",
+        "train/barrier_safe_loss",
+        "train/barrier_decrease_loss",
+        "train/barrier_unsafe_loss",
+        "rollout/ep_rew_mean",
+        "rollout/ep_cost_mean",
+        "safety/cost_regret",
+    ):
+        assert key in header, key
+    if safety_mode == "lagrangian":
+        assert "train/lagrange_multiplier" in header
+    assert model._n_updates > 0
+    assert all(np.isfinite(value) for value in logged.values() if isinstance(value, float))
+    # Cost regret is the training cost per env step.
+    assert model.cost_tracker.total_steps == model.num_timesteps
+    assert model.cost_tracker.cost_regret == pytest.approx(model.cost_tracker.total_cost / model.num_timesteps)
+
+
+def rollout_actions(model, env, n_steps=12):
+    obs = env.reset()
+    state, starts = None, np.ones((env.num_envs,), dtype=bool)
+    actions = []
+    for _ in range(n_steps):
+        action, state = model.predict(obs, state=state, episode_start=starts, deterministic=True)
+        actions.append(action)
+        obs, _, dones, _ = env.step(action)
+        starts = dones
+    return np.array(actions)
+
+
+@pytest.mark.parametrize("policy,obs_mode", POLICIES)
+def test_save_load_identical_actions(policy, obs_mode, tmp_path):
+    model = LatentBarrierAgent(policy, DotEnv(obs_mode), seed=1, **TINY)
+    model.learn(60)
+    model.save(tmp_path / "agent")
+    loaded = LatentBarrierAgent.load(tmp_path / "agent", env=DotEnv(obs_mode))
+    env = DummyVecEnv([lambda: DotEnv(obs_mode)])
+    env.seed(3)
+    before = rollout_actions(model, env)
+    env.seed(3)
+    after = rollout_actions(loaded, env)
+    np.testing.assert_array_equal(before, after)
+    # Every network and the optimizers came back.
+    for name, tensor in model.policy.state_dict().items():
+        th.testing.assert_close(tensor, loaded.policy.state_dict()[name], msg=name)
+    saved_state = model.policy.actor_optimizer.state_dict()["state"]
+    assert loaded.policy.actor_optimizer.state_dict()["state"].keys() == saved_state.keys()
+    assert loaded.safety_mode == model.safety_mode and loaded.sequence_length == model.sequence_length
+
+
+def test_predict_carries_and_resets_state():
+    model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, **TINY)
+    obs, _ = DotEnv().reset(seed=0)
+    first, state = model.predict(obs, deterministic=True)
+    assert len(state) == 3 and state[0].shape == (1, 16) and state[1].shape == (1, 4) and state[2].shape == (1, 2)
+    # episode_start resets the state: same action as from no state at all.
+    again, _ = model.predict(obs, state=state, episode_start=np.array([True]), deterministic=True)
+    np.testing.assert_allclose(first, again, rtol=1e-5, atol=1e-6)
+    # Without the reset, the history changes the latent.
+    _, carried = model.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
+    assert not np.allclose(carried[0], state[0])
+    with pytest.raises(ValueError, match="state holds"):
+        model.predict(np.stack([obs, obs]), state=state, episode_start=np.zeros(2, dtype=bool))
+
+
+def test_collection_resets_latent_on_episode_start():
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector", episode_length=5), seed=0, **TINY)
+    model.learn(12)
+    # After 12 steps of 5-step episodes, the last done was at step 10; the flags follow the envs.
+    assert model._last_episode_starts.dtype == bool
+    model.learn(3, reset_num_timesteps=False)
+    assert model._last_episode_starts.tolist() == [True]  # 15 steps: the episode just ended
+
+
+def test_evaluate_policy_and_safe_evaluation():
+    model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, **TINY)
+    model.learn(50)
+    mean_reward, std_reward = evaluate_policy(model, DotEnv(), n_eval_episodes=2)
+    assert np.isfinite(mean_reward) and np.isfinite(std_reward)
+    evaluation = evaluate_safe_policy(model, make_vec_env(DotEnv, n_envs=2), n_eval_episodes=4)
+    assert len(evaluation.episode_costs) == 4
+    assert all(0 <= cost <= 30 for cost in evaluation.episode_costs)
+
+
+def test_callbacks_and_progress_bar(tmp_path):
+    env = DotEnv()
+    model = LatentBarrierAgent("CnnPolicy", env, seed=0, **TINY)
+    checkpoint = CheckpointCallback(save_freq=50, save_path=str(tmp_path), save_replay_buffer=True)
+    evaluation = EvalCallback(DotEnv(), n_eval_episodes=1, eval_freq=60, log_path=str(tmp_path), verbose=0)
+    model.learn(120, callback=[checkpoint, evaluation], progress_bar=True)
+    saved = sorted(path.name for path in tmp_path.iterdir())
+    assert "rl_model_100_steps.zip" in saved and "rl_model_replay_buffer_100_steps.pkl" in saved
+    assert (tmp_path / "evaluations.npz").exists()
+    reloaded = LatentBarrierAgent.load(tmp_path / "rl_model_100_steps.zip", env=DotEnv())
+    reloaded.load_replay_buffer(tmp_path / "rl_model_replay_buffer_100_steps.pkl")
+    assert reloaded.replay_buffer.size() > 0
+    reloaded.learn(40, reset_num_timesteps=False)
+    assert reloaded.num_timesteps == 140
+
+
+@pytest.mark.parametrize("vec_env_class", [DummyVecEnv, SubprocVecEnv])
+def test_several_envs(vec_env_class):
+    env = make_vec_env(DotEnv, n_envs=2, vec_env_cls=vec_env_class)
+    model = LatentBarrierAgent("CnnPolicy", env, seed=0, **TINY)
+    model.learn(120)
+    assert model.num_timesteps == 120  # 3 collections of train_freq=20 steps in each of 2 envs
+    assert (model.replay_buffer.stored_steps > 0).all()
+    assert model._n_updates > 0
+    env.close()
+
+
+def test_set_env():
+    model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, **TINY)
+    model.learn(60)
+    new_env = make_vec_env(DotEnv, n_envs=1)
+    model.set_env(new_env)
+    model.learn(60, reset_num_timesteps=False)
+    assert model.num_timesteps == 120
+    assert model.get_env().venv is new_env  # wrapped in VecTransposeImage by SB3
+
+
+@pytest.mark.parametrize("device", ["auto", "cpu", "cuda"])
+def test_devices(device):
+    if device == "cuda" and not th.cuda.is_available():
+        pytest.skip("no CUDA device")
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), device=device, seed=0, **TINY)
+    model.learn(50)
+    expected = "cuda" if device == "cuda" or (device == "auto" and th.cuda.is_available()) else "cpu"
+    assert model.device.type == expected
+    assert next(model.policy.parameters()).device.type == expected
+
+
+def test_bf16_precision_trains():
+    model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, **{**TINY, "precision": "bf16"})
+    model.learn(60)
+    assert model.use_bf16 and model._n_updates > 0
+    assert all(p.dtype == th.float32 for p in model.policy.parameters())  # fp32 master weights
+
+
+def test_env_without_cost_warns_once_and_trains():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = LatentBarrierAgent("MlpPolicy", DotEnv("vector", with_cost=False), seed=0, **TINY)
+        model.learn(60)
+    messages = [str(w.message) for w in caught if "info['cost']" in str(w.message)]
+    assert len(messages) == 1
+    assert model.cost_tracker.total_cost == 0.0
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "MountainCarContinuous-v0"])
+def test_gymnasium_envs_not_written_here(env_id):
+    model = LatentBarrierAgent("MlpPolicy", env_id, seed=0, **TINY)
+    model.learn(80)
+    assert model._n_updates > 0
+    mean_reward, _ = evaluate_policy(model, gym.make(env_id), n_eval_episodes=1)
+    assert np.isfinite(mean_reward)
+
+
+def test_bad_inputs():
+    with pytest.raises(TypeError, match="continuous Box action space"):
+        LatentBarrierAgent("MlpPolicy", "CartPole-v1", **TINY)
+    with pytest.raises(ValueError, match="CnnPolicy needs image observations"):
+        LatentBarrierAgent("CnnPolicy", DotEnv("vector"), **TINY)
+    with pytest.raises(ValueError, match="MlpPolicy needs a flat vector"):
+        LatentBarrierAgent("MlpPolicy", DotEnv("image"), **TINY)
+    with pytest.raises(ValueError, match="smaller than the convolutional encoder accepts"):
+        LatentBarrierAgent("CnnPolicy", DotEnv("image", size=32), **TINY)
+    with pytest.raises(ValueError, match="Unknown safety_mode 'cbf'"):
+        LatentBarrierAgent("CnnPolicy", DotEnv(), safety_mode="cbf", **TINY)
+    with pytest.raises(ValueError, match="Unknown precision"):
+        LatentBarrierAgent("CnnPolicy", DotEnv(), **{**TINY, "precision": "fp8"})
+    with pytest.raises(ValueError, match="barrier_coefs"):
+        LatentBarrierAgent("CnnPolicy", DotEnv(), barrier_coefs=(1.0, 1.0), **TINY)
+    with pytest.raises(ValueError, match="sequence_length must be a positive integer"):
+        LatentBarrierAgent("CnnPolicy", DotEnv(), **{**TINY, "sequence_length": 0})
+    model = LatentBarrierAgent("MlpPolicy", NonFiniteRewardEnv("vector"), **TINY)
+    with pytest.raises(ValueError, match="non-finite reward"):
+        model.learn(10)
