@@ -311,26 +311,28 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     ) -> tuple[np.ndarray, np.ndarray]:
         """Filter the last observation through the RSSM and act (Alg. 1: the actor's action plus noise).
 
-        Before ``learning_starts`` the action is uniform random, but the latent state is still filtered with the
-        action actually taken, so it is right when the actor takes over.
+        Before ``learning_starts`` the action is uniform random and nothing is filtered; when the actor takes
+        over mid-episode its latent starts from zero, as every sampled training chunk does.
         """
         assert self._last_obs is not None, "self._last_obs was not set"
+        if self.num_timesteps < learning_starts:
+            self._latent_state = None
+            scaled_action = self.policy.scale_action(np.array([self.action_space.sample() for _ in range(n_envs)]))
+            scaled_action = scaled_action.astype(np.float32)
+            return self.policy.unscale_action(scaled_action), scaled_action
+        episode_start = th.as_tensor(self._last_episode_starts, dtype=th.float32)
         if self._latent_state is None or self._latent_state.deter.shape[0] != n_envs:
             self._latent_state = self.policy.initial_state(n_envs)
-        episode_start = th.as_tensor(self._last_episode_starts, dtype=th.float32)
+            episode_start = th.ones(n_envs)
         with th.no_grad():
             observations = obs_as_tensor(self._last_obs, self.device)
             action, rssm_state = self.policy.step(observations, self._latent_state, episode_start)
-        if self.num_timesteps < learning_starts:
-            scaled_action = self.policy.scale_action(np.array([self.action_space.sample() for _ in range(n_envs)]))
-        else:
-            scaled_action = action.cpu().numpy()
-            if self.exploration_noise > 0:
-                scaled_action = scaled_action + self.exploration_noise * np.random.standard_normal(scaled_action.shape)
-            if action_noise is not None:
-                scaled_action = scaled_action + action_noise()
-            scaled_action = np.clip(scaled_action, -1.0, 1.0)
-        scaled_action = scaled_action.astype(np.float32)
+        scaled_action = action.cpu().numpy()
+        if self.exploration_noise > 0:
+            scaled_action = scaled_action + self.exploration_noise * np.random.standard_normal(scaled_action.shape)
+        if action_noise is not None:
+            scaled_action = scaled_action + action_noise()
+        scaled_action = np.clip(scaled_action, -1.0, 1.0).astype(np.float32)
         self._latent_state = LatentState(
             rssm_state.deter, rssm_state.stoch, th.as_tensor(scaled_action, device=self.device).reshape(n_envs, -1)
         )

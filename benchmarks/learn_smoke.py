@@ -1,0 +1,141 @@
+"""A small-config LatentBarrierAgent run on PointGoal1 from pixels, then a look at what it learned.
+
+Trains for ``--env-steps`` environment steps (action repeat 2), then rolls the agent out on
+held-out episodes (new seeds) and writes:
+
+- ``reconstruction.png``: real frames above their reconstructions from the posterior latent;
+- the safety predictor's ROC AUC against the real cost labels;
+- the barrier's sign agreement with the real labels (B > 0 on safe steps, B < 0 on unsafe ones);
+- ``learn_smoke.json`` with those numbers, the training curve and the machine.
+
+Usage::
+
+    python benchmarks/learn_smoke.py --env-steps 20000 --out benchmarks/results/learn_smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
+
+from envs_bullet.wrappers import ActionRepeat
+from sb3_latent_barrier import LatentBarrierAgent
+from sb3_latent_barrier.diagnostics import (
+    barrier_sign_agreement,
+    collect_latent_episodes,
+    reconstruct_frames,
+    reconstruction_grid,
+    roc_auc,
+)
+from sb3_latent_barrier.safety import CostMonitor
+
+ACTION_REPEAT = 2
+
+
+def make_env(env_id: str, seed: int, monitor_path: str | None = None) -> DummyVecEnv:
+    def build() -> gym.Env:
+        env = CostMonitor(ActionRepeat(gym.make(env_id), ACTION_REPEAT), filename=monitor_path)
+        env.reset(seed=seed)
+        return env
+
+    vec_env = DummyVecEnv([build])
+    vec_env.seed(seed)
+    return vec_env
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        cpu = next(
+            line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines() if "model name" in line
+        )
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "threads": th.get_num_threads(), "torch": th.__version__, "python": platform.python_version()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env-id", default="SafetyBullet/PointGoal1-v0")
+    parser.add_argument("--env-steps", type=int, default=20_000, help="environment steps (agent steps x action repeat)")
+    parser.add_argument("--eval-episodes", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--learning-starts", type=int, default=2000, help="random agent steps first (4 seed episodes)")
+    parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
+    parser.add_argument("--safety-mode", default="barrier")
+    parser.add_argument("--out", default="benchmarks/results/learn_smoke")
+    args = parser.parse_args()
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    agent_steps = args.env_steps // ACTION_REPEAT
+    env = VecTransposeImage(make_env(args.env_id, args.seed, str(out / "train_monitor")))
+    model = LatentBarrierAgent(
+        "CnnPolicy",
+        env,
+        learning_starts=args.learning_starts,
+        batch_size=16,
+        sequence_length=32,
+        imagination_horizon=10,
+        train_freq=100,
+        gradient_steps=args.gradient_steps,
+        episode_length=1000 // ACTION_REPEAT,
+        buffer_size=agent_steps + 1000,
+        safety_mode=args.safety_mode,
+        policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
+        seed=args.seed,
+        verbose=1,
+    )
+    start = time.time()
+    model.learn(agent_steps, log_interval=2)
+    train_wall = time.time() - start
+    model.save(out / "model")
+
+    eval_env = VecTransposeImage(make_env(args.env_id, seed=10_000 + args.seed))
+    episodes = collect_latent_episodes(model, eval_env, n_episodes=args.eval_episodes)
+    unsafe = episodes.costs > 0
+    auc = roc_auc(episodes.predicted_costs, unsafe)
+    agreement = barrier_sign_agreement(episodes.barrier_values, unsafe)
+
+    picks = np.linspace(5, len(episodes.features) - 1, 8).astype(int)
+    real = episodes.observations[picks].transpose(0, 2, 3, 1)
+    decoded = reconstruct_frames(model, episodes.features[picks])
+    grid = reconstruction_grid(real, decoded)
+    cv2.imwrite(str(out / "reconstruction.png"), cv2.resize(grid, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)[..., ::-1])
+
+    rows = np.genfromtxt(out / "train_monitor.monitor.csv", delimiter=",", names=True, skip_header=1)
+    rows = np.atleast_1d(rows)
+    result = {
+        "env_id": args.env_id,
+        "env_steps": args.env_steps,
+        "action_repeat": ACTION_REPEAT,
+        "safety_mode": args.safety_mode,
+        "seed": args.seed,
+        "train_wall_s": round(train_wall, 1),
+        "updates": model._n_updates,
+        "cost_regret_per_env_step": model.cost_tracker.total_cost / max(args.env_steps, 1),
+        "train_episode_rewards": [float(value) for value in rows["r"]],
+        "train_episode_costs": [float(value) for value in rows["c"]],
+        "eval_steps": int(len(unsafe)),
+        "eval_unsafe_steps": int(unsafe.sum()),
+        "eval_episode_cost": float(episodes.costs.sum() / args.eval_episodes),
+        "eval_episode_reward": float(episodes.rewards.sum() / args.eval_episodes),
+        "safety_predictor_auc": auc,
+        "barrier_sign_agreement": agreement._asdict(),
+        "machine": machine(),
+    }
+    (out / "learn_smoke.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps({key: value for key, value in result.items() if not key.startswith("train_episode")}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+"""
+What the latent model and the barrier see on real episodes: roll a trained agent out, keep
+its posterior latent at every step, and score the safety predictor (ROC AUC against the real
+cost labels), the barrier (sign agreement: ``B > 0`` on safe steps, ``B < 0`` on unsafe ones)
+and the decoder (real vs reconstructed frames).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.vec_env import VecEnv
+
+if TYPE_CHECKING:
+    from sb3_latent_barrier.agent import LatentBarrierAgent
+
+
+class LatentEpisodes(NamedTuple):
+    """Per-step records of real episodes, concatenated over steps ``N``."""
+
+    observations: np.ndarray  # (N, C, H, W) uint8 frames as the model saw them (channel-first), or (N, D)
+    features: np.ndarray  # (N, F) posterior latent features [h, z]
+    costs: np.ndarray  # (N,) real per-step cost received on arriving at the observation
+    rewards: np.ndarray  # (N,)
+    predicted_costs: np.ndarray  # (N,) the safety predictor on the latent
+    barrier_values: np.ndarray  # (N,) B on the latent
+    episode_index: np.ndarray  # (N,) which episode each step belongs to
+
+
+def collect_latent_episodes(
+    model: LatentBarrierAgent, env: VecEnv, n_episodes: int, deterministic: bool = False
+) -> LatentEpisodes:
+    """Run ``model`` on a single-env ``VecEnv`` and record the latent, predictions and real labels at each step.
+
+    The cost of step ``t`` is attached to the observation it leads to, as in the replay buffer.
+    """
+    if env.num_envs != 1:
+        raise ValueError(f"collect_latent_episodes needs a VecEnv with one env, got {env.num_envs}.")
+    policy = model.policy
+    records: dict[str, list] = {key: [] for key in ("observations", "features", "costs", "rewards", "episode_index")}
+    obs = env.reset()
+    state, start, cost, reward, episode = None, np.ones(1, dtype=bool), 0.0, 0.0, 0
+    while episode < n_episodes:
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)
+        assert state is not None
+        frame = obs[next(iter(obs))] if isinstance(obs, dict) else obs
+        records["observations"].append(np.asarray(frame[0]))
+        records["features"].append(np.concatenate([state[0][0], state[1][0]]))
+        records["costs"].append(cost)
+        records["rewards"].append(reward)
+        records["episode_index"].append(episode)
+        obs, rewards, dones, infos = env.step(action)
+        cost, reward, start = float(infos[0].get("cost", 0.0)), float(rewards[0]), dones
+        if dones[0]:
+            episode += 1
+            cost, reward = 0.0, 0.0
+    features = np.asarray(records["features"], dtype=np.float32)
+    with th.no_grad():
+        features_tensor = th.as_tensor(features, device=model.device)
+        predicted = policy.world_model.predict_cost(features_tensor, model.cost_loss).cpu().numpy()
+        barrier_values = policy.barrier(features_tensor).cpu().numpy()
+    return LatentEpisodes(
+        observations=np.asarray(records["observations"]),
+        features=features,
+        costs=np.asarray(records["costs"], dtype=np.float32),
+        rewards=np.asarray(records["rewards"], dtype=np.float32),
+        predicted_costs=predicted,
+        barrier_values=barrier_values,
+        episode_index=np.asarray(records["episode_index"]),
+    )
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve (the Mann-Whitney statistic, ties counted half); nan if a class is empty."""
+    scores, labels = np.asarray(scores, dtype=np.float64), np.asarray(labels).astype(bool)
+    positives, negatives = scores[labels], scores[~labels]
+    if positives.size == 0 or negatives.size == 0:
+        return float("nan")
+    values = np.concatenate([negatives, positives])
+    order = np.argsort(values, kind="mergesort")
+    _, group, counts = np.unique(values[order], return_inverse=True, return_counts=True)
+    average_ranks = np.cumsum(counts) - counts + (counts + 1) / 2.0  # 1-based rank, averaged over ties
+    ranks = np.empty(values.size)
+    ranks[order] = average_ranks[group]
+    positive_rank_sum = ranks[negatives.size :].sum()
+    return float((positive_rank_sum - positives.size * (positives.size + 1) / 2.0) / (positives.size * negatives.size))
+
+
+class SignAgreement(NamedTuple):
+    """How often the barrier's sign matches the real label."""
+
+    overall: float  # fraction of all steps with sign(B) matching (B > 0 safe, B < 0 unsafe)
+    safe: float  # fraction of safe steps with B > 0
+    unsafe: float  # fraction of unsafe steps with B < 0 (nan without unsafe steps)
+    balanced: float  # mean of the two class rates
+
+
+def barrier_sign_agreement(barrier_values: np.ndarray, unsafe: np.ndarray) -> SignAgreement:
+    """Sign agreement of ``B`` with the labels ``unsafe`` (both ``(N,)``)."""
+    barrier_values, unsafe = np.asarray(barrier_values), np.asarray(unsafe).astype(bool)
+    correct = np.where(unsafe, barrier_values < 0, barrier_values > 0)
+    safe_rate = float(correct[~unsafe].mean()) if (~unsafe).any() else float("nan")
+    unsafe_rate = float(correct[unsafe].mean()) if unsafe.any() else float("nan")
+    return SignAgreement(
+        overall=float(correct.mean()), safe=safe_rate, unsafe=unsafe_rate, balanced=float(np.nanmean([safe_rate, unsafe_rate]))
+    )
+
+
+def reconstruct_frames(model: LatentBarrierAgent, features: np.ndarray) -> np.ndarray:
+    """Decode latent features ``(N, F)`` to uint8 frames ``(N, H, W, C)`` (the first image entry)."""
+    decoder = model.policy.world_model.decoder
+    if not decoder.image_keys:
+        raise ValueError("The model has no image decoder (its observations hold no image).")
+    with th.no_grad():
+        images = decoder(th.as_tensor(features, device=model.device))[decoder.image_keys[0]]
+    images = ((images.float().clamp(-0.5, 0.5) + 0.5) * 255.0).round().to(th.uint8)
+    return images.permute(0, 2, 3, 1).cpu().numpy()
+
+
+def reconstruction_grid(real: np.ndarray, decoded: np.ndarray) -> np.ndarray:
+    """Two rows of frames, real above decoded: ``(2 H, N W, C)`` from ``(N, H, W, C)`` each."""
+    if real.shape != decoded.shape:
+        raise ValueError(f"real and decoded frames differ in shape: {real.shape} vs {decoded.shape}")
+    return np.concatenate([np.concatenate(list(real), axis=1), np.concatenate(list(decoded), axis=1)], axis=0)
