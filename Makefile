@@ -12,7 +12,7 @@ $(STAMP): setup.cfg pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	# torch first, pinned: it is the CPU build on this machine kind; anything else pulls a CUDA build.
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e ".[tests,zoo,notebooks]"
+	$(BIN)/python -m pip install --quiet -e ".[tests,zoo]"
 	touch $(STAMP)
 
 install: $(STAMP)

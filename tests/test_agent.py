@@ -276,3 +276,11 @@ def test_bad_inputs():
     model = LatentBarrierAgent("MlpPolicy", NonFiniteRewardEnv("vector"), **TINY)
     with pytest.raises(ValueError, match="non-finite reward"):
         model.learn(10)
+
+
+def test_safety_bullet_task_by_id():
+    model = LatentBarrierAgent("CnnPolicy", "SafetyBullet/PointGoal1-v0", seed=0, **TINY)
+    assert model.observation_space.shape == (3, 64, 64)  # SB3 transposes the (64, 64, 3) frames
+    model.learn(60)
+    assert model._n_updates > 0
+    assert model.cost_tracker.total_steps == 60
