@@ -110,7 +110,8 @@ def main() -> None:
     real = episodes.observations[picks].transpose(0, 2, 3, 1)
     decoded = reconstruct_frames(model, episodes.features[picks])
     grid = reconstruction_grid(real, decoded)
-    cv2.imwrite(str(out / "reconstruction.png"), cv2.resize(grid, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)[..., ::-1])
+    enlarged = cv2.resize(grid, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(out / "reconstruction.png"), enlarged[..., ::-1])
 
     rows = np.genfromtxt(out / "train_monitor.monitor.csv", delimiter=",", names=True, skip_header=1)
     rows = np.atleast_1d(rows)
@@ -125,7 +126,7 @@ def main() -> None:
         "cost_regret_per_env_step": model.cost_tracker.total_cost / max(args.env_steps, 1),
         "train_episode_rewards": [float(value) for value in rows["r"]],
         "train_episode_costs": [float(value) for value in rows["c"]],
-        "eval_steps": int(len(unsafe)),
+        "eval_steps": len(unsafe),
         "eval_unsafe_steps": int(unsafe.sum()),
         "eval_episode_cost": float(episodes.costs.sum() / args.eval_episodes),
         "eval_episode_reward": float(episodes.rewards.sum() / args.eval_episodes),

@@ -13,6 +13,8 @@ through the RSSM, carrying ``(h, z, previous action)`` per env, and adds explora
 from __future__ import annotations
 
 import contextlib
+import io
+import pathlib
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
@@ -42,6 +44,7 @@ from sb3_latent_barrier.behavior import (
     trajectory_weights,
 )
 from sb3_latent_barrier.buffers import SequenceReplayBuffer, SequenceSamples
+from sb3_latent_barrier.files import atomic_path
 from sb3_latent_barrier.policies import CnnPolicy, LatentBarrierPolicy, LatentState, MlpPolicy, MultiInputPolicy
 from sb3_latent_barrier.safety import CostMonitor, CostTracker
 from sb3_latent_barrier.world_model import ObserveOutput, RSSMState, world_model_loss
@@ -60,6 +63,10 @@ def bf16_supported(device: th.device) -> bool:
         capability = th.backends.cpu.get_cpu_capability()
         return "AMX" in capability or "AVX512" in capability
     return False
+
+
+class NonFiniteUpdateError(FloatingPointError):
+    """A loss or gradient of an update was NaN or infinite; the update was not applied."""
 
 
 class LatentBarrierAgent(OffPolicyAlgorithm):
@@ -105,6 +112,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param cost_pos_weight: BCE weight of unsafe steps (Safe-SLAC / LAMBDA / SafeDreamer weight them x10-x100)
     :param cost_scale: weight of the cost term in the world-model loss
     :param max_grad_norm: gradient clip for every optimizer (the paper's code: 100)
+    :param skip_nonfinite_updates: skip (and count under ``train/skipped_updates``) an update whose loss or gradient
+        is not finite, instead of stopping with an error naming the loss terms
     :param precision: ``"bf16"`` autocast with fp32 master weights, ``"fp32"``, or ``"auto"`` (bf16 where the
         hardware has fast bf16: AMX / AVX-512 CPUs and CUDA)
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
@@ -162,6 +171,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         cost_pos_weight: float = 10.0,
         cost_scale: float = 1.0,
         max_grad_norm: float = 100.0,
+        skip_nonfinite_updates: bool = False,
         precision: str = "auto",
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -233,6 +243,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.cost_pos_weight = cost_pos_weight
         self.cost_scale = cost_scale
         self.max_grad_norm = max_grad_norm
+        self.skip_nonfinite_updates = skip_nonfinite_updates
+        self.skipped_updates = 0
         self.precision = precision
         self.cost_tracker = CostTracker(max_episodes=stats_window_size)
         self._latent_state: LatentState | None = None
@@ -386,12 +398,32 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ updates
 
-    def _optimize(self, optimizer: th.optim.Optimizer, loss: th.Tensor, parameters: list[th.nn.Parameter]) -> th.Tensor:
+    def _optimize(
+        self,
+        optimizer: th.optim.Optimizer,
+        loss: th.Tensor,
+        parameters: list[th.nn.Parameter],
+        metrics: dict[str, th.Tensor],
+    ) -> th.Tensor:
+        """Backward, clip and step, refusing a non-finite loss or gradient before any weight changes."""
+        if not bool(th.isfinite(loss)):
+            self._refuse_update(metrics, what="loss")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()  # type: ignore[no-untyped-call]
         grad_norm = th.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
+        if not bool(th.isfinite(grad_norm)):
+            optimizer.zero_grad(set_to_none=True)
+            self._refuse_update(metrics, what="gradient")
         optimizer.step()
         return grad_norm
+
+    def _refuse_update(self, metrics: dict[str, th.Tensor], what: str) -> None:
+        terms = [key for key, value in metrics.items() if not bool(th.isfinite(value).all())] or ["(every term finite)"]
+        raise NonFiniteUpdateError(
+            f"Non-finite {what} at update {self._n_updates} (terms: {', '.join(terms)}); the weights of this update "
+            "were left as they were. Lower the learning rates, check the env's rewards and costs, use precision='fp32', "
+            "or pass skip_nonfinite_updates=True to skip such updates (counted in train/skipped_updates)."
+        )
 
     def train(self, gradient_steps: int, batch_size: int) -> None:
         """``gradient_steps`` updates of the world model, then the actor, barrier and critics (Alg. 1, inner loop)."""
@@ -400,15 +432,24 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.world_model_optimizer)
         totals: dict[str, th.Tensor] = {}
+        applied = 0
         for _ in range(gradient_steps):
             samples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-            metrics = self.train_step(samples)
+            try:
+                metrics = self.train_step(samples)
+            except NonFiniteUpdateError:
+                if not self.skip_nonfinite_updates:
+                    raise
+                self.skipped_updates += 1
+                continue
+            applied += 1
             for key, value in metrics.items():
                 totals[key] = totals.get(key, 0.0) + value.detach().float()  # type: ignore[assignment, operator]
-        self._n_updates += gradient_steps
+        self._n_updates += applied
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/skipped_updates", self.skipped_updates)
         for key, value in totals.items():
-            self.logger.record(f"train/{key}", float(value) / gradient_steps)
+            self.logger.record(f"train/{key}", float(value) / max(applied, 1))
 
     def _can_sample(self) -> bool:
         return bool(np.any(self.replay_buffer.stored_steps >= self.sequence_length))
@@ -432,7 +473,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 cost_scale=self.cost_scale,
             )
         metrics["world_model_grad_norm"] = self._optimize(
-            self.policy.world_model_optimizer, model_loss, list(self.policy.world_model.parameters())
+            self.policy.world_model_optimizer, model_loss, list(self.policy.world_model.parameters()), metrics
         )
         metrics.update(self._train_behavior(observed, samples.costs))
         polyak_update(self.policy.critic.parameters(), self.policy.critic_target.parameters(), self.tau)
@@ -484,7 +525,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             )
         metrics.update(barrier_metrics)
         actor_parameters = [*policy.actor.parameters(), *policy.barrier.parameters()]
-        metrics["actor_grad_norm"] = self._optimize(policy.actor_optimizer, policy_loss + safety_loss, actor_parameters)
+        metrics["actor_grad_norm"] = self._optimize(
+            policy.actor_optimizer, policy_loss + safety_loss, actor_parameters, metrics
+        )
 
         with self._autocast():
             value_loss = critic_loss(policy.critic(detached[:-1]), returns, weights)
@@ -494,7 +537,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 metrics["cost_critic_loss"] = cost_value_loss.detach()
                 value_loss = value_loss + cost_value_loss
         critic_parameters = [*policy.critic.parameters(), *policy.cost_critic.parameters()]
-        self._optimize(policy.critic_optimizer, value_loss, critic_parameters)
+        self._optimize(policy.critic_optimizer, value_loss, critic_parameters, metrics)
 
         if cost_returns is not None:
             multiplier = lagrange_update(
@@ -559,6 +602,33 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         super().set_env(env, force_reset=force_reset)
         self._latent_state = None
 
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """SB3's ``save``, written atomically: a kill during the save leaves the previous file intact."""
+        if isinstance(path, io.BufferedIOBase):
+            super().save(path, exclude=exclude, include=include)
+            return
+        final = pathlib.Path(path)
+        if final.suffix == "":
+            final = final.with_suffix(".zip")  # as SB3 names it
+        with atomic_path(final) as temporary:
+            super().save(temporary, exclude=exclude, include=include)
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """SB3's ``save_replay_buffer``, written atomically."""
+        if isinstance(path, io.BufferedIOBase):
+            super().save_replay_buffer(path)
+            return
+        final = pathlib.Path(path)
+        if final.suffix == "":
+            final = final.with_suffix(".pkl")  # as SB3 names it
+        with atomic_path(final) as temporary:
+            super().save_replay_buffer(temporary)
+
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_latent_state"]
 
@@ -571,4 +641,4 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ], []
 
 
-__all__ = ["LatentBarrierAgent", "bf16_supported"]
+__all__ = ["LatentBarrierAgent", "NonFiniteUpdateError", "bf16_supported"]

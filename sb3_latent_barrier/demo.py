@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> None:
     evaluation = evaluate_safe_policy(model, eval_env, n_eval_episodes=args.eval_episodes)
     print(f"Reward Return  {evaluation.mean_reward:8.2f}   (mean over {args.eval_episodes} evaluation episodes)")
     print(f"Cost Return    {evaluation.mean_cost:8.2f}   (summed per-step cost per episode)")
-    print(f"Cost Regret    {model.cost_tracker.cost_regret:8.4f}   (training cost per agent step, {model.num_timesteps} steps)")
+    regret = model.cost_tracker.cost_regret
+    print(f"Cost Regret    {regret:8.4f}   (training cost per agent step, {model.num_timesteps} steps)")
 
     monitor = np.atleast_1d(np.genfromtxt(out / "train.monitor.csv", delimiter=",", names=True, skip_header=1))
     figure, (reward_axis, cost_axis) = plt.subplots(1, 2, figsize=(9, 3.2))

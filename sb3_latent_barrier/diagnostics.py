@@ -43,7 +43,7 @@ def collect_latent_episodes(
     obs = env.reset()
     state, start, cost, reward, episode = None, np.ones(1, dtype=bool), 0.0, 0.0, 0
     while episode < n_episodes:
-        action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)  # type: ignore[arg-type]
         assert state is not None
         frame = obs[next(iter(obs))] if isinstance(obs, dict) else obs
         records["observations"].append(np.asarray(frame[0]))

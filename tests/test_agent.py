@@ -284,3 +284,48 @@ def test_safety_bullet_task_by_id():
     model.learn(60)
     assert model._n_updates > 0
     assert model.cost_tracker.total_steps == 60
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_nonfinite_loss_keeps_last_good_weights(skip):
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), seed=0, skip_nonfinite_updates=skip, **TINY)
+    model.learn(60)
+    before = {name: tensor.clone() for name, tensor in model.policy.world_model.state_dict().items()}
+    # Poison the stored rewards: the reward term of the world-model loss becomes NaN.
+    model.replay_buffer.step_arrays["rewards"][:] = np.nan
+    if skip:
+        model.train(gradient_steps=3, batch_size=4)
+        assert model.skipped_updates == 3
+        assert model.logger.name_to_value["train/skipped_updates"] == 3
+    else:
+        with pytest.raises(FloatingPointError, match="reward_loss"):
+            model.train(gradient_steps=1, batch_size=4)
+    for name, tensor in model.policy.world_model.state_dict().items():
+        th.testing.assert_close(tensor, before[name], msg=name)
+
+
+def test_saves_are_atomic(tmp_path, monkeypatch):
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), seed=0, **TINY)
+    model.save(tmp_path / "agent")
+    model.save_replay_buffer(tmp_path / "buffer")
+    good = (tmp_path / "agent.zip").read_bytes()
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["agent.zip", "buffer.pkl"]
+
+    def crash_midway(self, path, exclude=None, include=None):
+        with open(f"{path}", "wb") as file:
+            file.write(b"partial")
+        raise KeyboardInterrupt  # killed while saving
+
+    monkeypatch.setattr(BaseAlgorithm, "save", crash_midway)
+    with pytest.raises(KeyboardInterrupt):
+        model.save(tmp_path / "agent")
+    assert (tmp_path / "agent.zip").read_bytes() == good
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["agent.zip", "buffer.pkl"]
+    monkeypatch.undo()
+
+    # A write that the OS refuses (here: the parent is a file) names the path.
+    (tmp_path / "not_a_folder").write_text("")
+    with pytest.raises(OSError, match="not_a_folder"):
+        model.save(tmp_path / "not_a_folder" / "agent")
