@@ -73,7 +73,10 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); 1 on a shared machine")
     args = parser.parse_args()
+    if args.threads > 0:
+        th.set_num_threads(args.threads)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
