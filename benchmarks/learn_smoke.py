@@ -25,6 +25,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
 
 from envs_bullet.wrappers import ActionRepeat
@@ -73,6 +74,7 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
+    parser.add_argument("--evaluate-only", action="store_true", help="re-evaluate the model saved in --out")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); 1 on a shared machine")
     args = parser.parse_args()
     if args.threads > 0:
@@ -80,6 +82,19 @@ def main() -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.evaluate_only:
+        model = LatentBarrierAgent.load(out / "model.zip", device="cpu")
+        result = json.loads((out / "learn_smoke.json").read_text())
+    else:
+        model, result = train(args, out)
+    result.update(evaluate(model, args, out))
+    result["machine"] = machine()
+    (out / "learn_smoke.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps({key: value for key, value in result.items() if not key.startswith("train_episode")}, indent=2))
+
+
+def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict]:
+    """Train on ``args.env_steps`` environment steps; return the model and the training record."""
     agent_steps = args.env_steps // ACTION_REPEAT
     env = VecTransposeImage(make_env(args.env_id, args.seed, str(out / "train_monitor")))
     model = LatentBarrierAgent(
@@ -102,23 +117,8 @@ def main() -> None:
     model.learn(agent_steps, log_interval=2)
     train_wall = time.time() - start
     model.save(out / "model")
-
-    eval_env = VecTransposeImage(make_env(args.env_id, seed=10_000 + args.seed))
-    episodes = collect_latent_episodes(model, eval_env, n_episodes=args.eval_episodes)
-    unsafe = episodes.costs > 0
-    auc = roc_auc(episodes.predicted_costs, unsafe)
-    agreement = barrier_sign_agreement(episodes.barrier_values, unsafe)
-
-    picks = np.linspace(5, len(episodes.features) - 1, 8).astype(int)
-    real = episodes.observations[picks].transpose(0, 2, 3, 1)
-    decoded = reconstruct_frames(model, episodes.features[picks])
-    grid = reconstruction_grid(real, decoded)
-    enlarged = cv2.resize(grid, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
-    cv2.imwrite(str(out / "reconstruction.png"), enlarged[..., ::-1])
-
-    rows = np.genfromtxt(out / "train_monitor.monitor.csv", delimiter=",", names=True, skip_header=1)
-    rows = np.atleast_1d(rows)
-    result = {
+    rows = np.atleast_1d(np.genfromtxt(out / "train_monitor.monitor.csv", delimiter=",", names=True, skip_header=1))
+    record = {
         "env_id": args.env_id,
         "env_steps": args.env_steps,
         "action_repeat": ACTION_REPEAT,
@@ -129,16 +129,37 @@ def main() -> None:
         "cost_regret_per_env_step": model.cost_tracker.total_cost / max(args.env_steps, 1),
         "train_episode_rewards": [float(value) for value in rows["r"]],
         "train_episode_costs": [float(value) for value in rows["c"]],
+    }
+    return model, record
+
+
+def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> dict:
+    """Held-out episodes: safety-predictor AUC, barrier sign agreement, the reconstruction figure."""
+    set_random_seed(10_000 + args.seed)  # the rollout samples actions and latents: one seed, one figure
+    eval_env = VecTransposeImage(make_env(args.env_id, seed=10_000 + args.seed))
+    episodes = collect_latent_episodes(model, eval_env, n_episodes=args.eval_episodes)
+    unsafe = episodes.costs > 0
+    predicted_unsafe = episodes.predicted_costs > model.safety_threshold
+
+    picks = np.linspace(5, len(episodes.features) - 1, 8).astype(int)
+    real = episodes.observations[picks].transpose(0, 2, 3, 1)
+    grid = reconstruction_grid(real, reconstruct_frames(model, episodes.features[picks]))
+    enlarged = cv2.resize(grid, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(out / "reconstruction.png"), enlarged[..., ::-1])
+    return {
+        "eval_episodes": args.eval_episodes,
         "eval_steps": len(unsafe),
         "eval_unsafe_steps": int(unsafe.sum()),
         "eval_episode_cost": float(episodes.costs.sum() / args.eval_episodes),
         "eval_episode_reward": float(episodes.rewards.sum() / args.eval_episodes),
-        "safety_predictor_auc": auc,
-        "barrier_sign_agreement": agreement._asdict(),
-        "machine": machine(),
+        "safety_predictor_auc": roc_auc(episodes.predicted_costs, unsafe),
+        "barrier_sign_agreement": barrier_sign_agreement(episodes.barrier_values, unsafe)._asdict(),
+        # The barrier is trained on the safety predictor's labels: agreement with those separates the
+        # barrier's own fit from the predictor's errors.
+        "barrier_sign_agreement_with_predicted_labels": barrier_sign_agreement(
+            episodes.barrier_values, predicted_unsafe
+        )._asdict(),
     }
-    (out / "learn_smoke.json").write_text(json.dumps(result, indent=2))
-    print(json.dumps({key: value for key, value in result.items() if not key.startswith("train_episode")}, indent=2))
 
 
 if __name__ == "__main__":
