@@ -15,6 +15,8 @@ from __future__ import annotations
 import contextlib
 import io
 import pathlib
+import pickle
+import zipfile
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
@@ -26,6 +28,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import obs_as_tensor, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
@@ -628,6 +631,65 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             final = final.with_suffix(".pkl")  # as SB3 names it
         with atomic_path(final) as temporary:
             super().save_replay_buffer(temporary)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfLatentBarrierAgent],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfLatentBarrierAgent:
+        """SB3's ``load``, with an error naming the file when it is damaged or was saved by another algorithm."""
+        if not isinstance(path, io.BufferedIOBase):
+            try:
+                data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=custom_objects, load_data=True)
+            except (AssertionError, ValueError, RuntimeError, KeyError, EOFError, pickle.UnpicklingError,
+                    zipfile.BadZipFile) as error:
+                raise ValueError(
+                    f"{path} is not a readable model file ({type(error).__name__}: {error}); it may be truncated or "
+                    "damaged: load an earlier checkpoint or save the model again."
+                ) from error
+            if not data or "policy_class" not in data:
+                raise ValueError(
+                    f"{path} is not a readable model file (it holds no model data); it may be truncated or damaged: "
+                    "load an earlier checkpoint or save the model again."
+                )
+            policy_class = data["policy_class"]
+            if not (isinstance(policy_class, type) and issubclass(policy_class, LatentBarrierPolicy)):
+                name = getattr(policy_class, "__name__", repr(policy_class))
+                raise ValueError(
+                    f"{path} was not saved by LatentBarrierAgent (its policy is {name}); "
+                    "load it with the algorithm that saved it (e.g. stable_baselines3.PPO.load)."
+                )
+        return super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
+    def load_replay_buffer(
+        self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True
+    ) -> None:
+        """SB3's ``load_replay_buffer``, refusing a buffer recorded with other observation or action spaces."""
+        previous = self.replay_buffer
+        super().load_replay_buffer(path, truncate_last_traj=truncate_last_traj)
+        buffer = self.replay_buffer
+        if buffer.observation_space != self.observation_space or buffer.action_space != self.action_space:
+            found = (buffer.observation_space, buffer.action_space)
+            self.replay_buffer = previous  # keep the agent's own buffer untouched
+            raise ValueError(
+                f"The replay buffer in {path} was recorded with observation space {found[0]} and action space "
+                f"{found[1]}, but this agent has {self.observation_space} and {self.action_space}; load a buffer "
+                "saved from the same env."
+            )
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_latent_state"]
