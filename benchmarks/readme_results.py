@@ -65,7 +65,8 @@ def render() -> str:
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
-            "balanced averages the two classes.",
+            "balanced averages the two classes. The barrier is trained on the safety predictor's labels: where it "
+            "agrees with those far more than with the real ones, the predictor is the weak link, not the barrier.",
             "",
         ]
     rows, baseline = baseline_rows()
