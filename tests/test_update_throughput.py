@@ -1,0 +1,86 @@
+"""The update-throughput benchmark end to end at ``--tiny`` sizes: its JSON schema and arithmetic, not its speed."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "update_throughput.py"
+
+TOP_LEVEL_NUMBERS = (
+    "s_per_update",
+    "s_per_update_fp32",
+    "gflop_per_update",
+    "achieved_gflops",
+    "peak_bf16_matmul_gflops",
+    "peak_fp32_matmul_gflops",
+    "policy_step_ms",
+    "learn_env_steps_per_s",
+    "replay_bytes_per_step",
+)
+SIZE_NUMBERS = (
+    "s_per_update",
+    "s_per_update_fp32",
+    "gflop_per_update",
+    "achieved_gflops",
+    "achieved_gflops_fp32",
+    "policy_step_ms",
+    "replay_bytes_per_step",
+    "speedup_vs_reference",
+    "speedup_fp32_vs_reference",
+    "gflop_over_reference",
+)
+
+
+def _positive_finite(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
+def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
+    """Every documented figure is present, finite and positive, and the derived ones follow from the measured ones."""
+    out = tmp_path / "update_throughput.json"
+    completed = subprocess.run(
+        [sys.executable, str(BENCHMARK), "--tiny", "--json", str(out)], capture_output=True, text=True, timeout=120
+    )
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    results = json.loads(out.read_text())
+
+    for key in TOP_LEVEL_NUMBERS:
+        assert _positive_finite(results[key]), (key, results[key])
+    assert math.isclose(results["achieved_gflops"], results["gflop_per_update"] / results["s_per_update"], rel_tol=1e-9)
+    assert math.isclose(
+        results["achieved_over_peak_bf16"], results["achieved_gflops"] / results["peak_bf16_matmul_gflops"], rel_tol=1e-9
+    )
+    assert results["tiny"] is True
+    assert set(results["sizes"]) == {"reference", "default"}
+    assert results["headline_size"] == "reference"
+
+    for name, entry in results["sizes"].items():
+        for key in SIZE_NUMBERS:
+            assert _positive_finite(entry[key]), (name, key, entry[key])
+        assert math.isclose(entry["achieved_gflops"], entry["gflop_per_update"] / entry["s_per_update"], rel_tol=1e-9)
+        assert math.isclose(
+            entry["achieved_gflops_fp32"], entry["gflop_per_update"] / entry["s_per_update_fp32"], rel_tol=1e-9
+        )
+        reference = entry["reference"]
+        assert (reference["s_per_update"], reference["gflop_per_update"]) == (9.05, 564.0)
+        assert math.isclose(entry["speedup_vs_reference"], 9.05 / entry["s_per_update"], rel_tol=1e-9)
+        assert math.isclose(entry["gflop_over_reference"], entry["gflop_per_update"] / 564.0, rel_tol=1e-9)
+        assert entry["s_per_update"] == sorted(entry["s_per_update_all"])[len(entry["s_per_update_all"]) // 2]
+        assert entry["config"]["batch_size"] == 2 and entry["config"]["sequence_length"] == 8
+    # The longer horizon of the reference sizes is more work on the same nets and batch.
+    assert results["sizes"]["reference"]["gflop_per_update"] > results["sizes"]["default"]["gflop_per_update"]
+    for key in ("s_per_update", "gflop_per_update", "policy_step_ms"):
+        assert results[key] == results["sizes"]["reference"][key]
+
+    learn = results["learn_config"]
+    assert learn["env_id"] == "SafetyBullet/PointGoal1-v0"
+    assert learn["updates_in_timed_steps"] >= 1
+    assert math.isclose(results["learn_env_steps_per_s"], learn["timed_agent_steps"] / learn["seconds"], rel_tol=1e-9)
+
+    machine = results["machine"]
+    for key in ("cpu_model", "torch_threads", "torch_version", "bf16_autocast"):
+        assert key in machine, key
+    assert machine["torch_threads"] == results["settings"]["threads"]
+    assert isinstance(machine["bf16_autocast"], bool)
