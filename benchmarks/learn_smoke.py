@@ -74,6 +74,7 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
+    parser.add_argument("--cost-pos-weight", type=float, default=10.0, help="BCE weight of unsafe steps")
     parser.add_argument("--evaluate-only", action="store_true", help="re-evaluate the model saved in --out")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); 1 on a shared machine")
     args = parser.parse_args()
@@ -109,6 +110,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         episode_length=1000 // ACTION_REPEAT,
         buffer_size=agent_steps + 1000,
         safety_mode=args.safety_mode,
+        cost_pos_weight=args.cost_pos_weight,
         policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
         seed=args.seed,
         verbose=1,
@@ -123,6 +125,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "env_steps": args.env_steps,
         "action_repeat": ACTION_REPEAT,
         "safety_mode": args.safety_mode,
+        "cost_pos_weight": args.cost_pos_weight,
         "seed": args.seed,
         "train_wall_s": round(train_wall, 1),
         "updates": model._n_updates,

@@ -59,12 +59,16 @@ COST_LOSSES = ("bce", "mse")
 
 
 def bf16_supported(device: th.device) -> bool:
-    """Whether bf16 autocast pays on ``device``: CUDA with bf16 support, or a CPU with AMX / AVX-512 BF16."""
+    """Whether bf16 autocast pays on ``device``: CUDA with bf16 support, or a CPU with AMX or AVX-512 BF16
+    instructions (read from ``/proc/cpuinfo``; elsewhere fp32 is assumed)."""
     if device.type == "cuda":
         return th.cuda.is_bf16_supported()
     if device.type == "cpu":
-        capability = th.backends.cpu.get_cpu_capability()
-        return "AMX" in capability or "AVX512" in capability
+        try:
+            flags = pathlib.Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+        return "amx_bf16" in flags or "avx512_bf16" in flags
     return False
 
 
