@@ -25,7 +25,8 @@ def learn_smoke_rows() -> list[str]:
         result = json.loads(path.read_text())
         agreement = result["barrier_sign_agreement"]
         rows.append(
-            f"| {result['env_steps']:,} | {result['updates']} | {result['safety_predictor_auc']:.3f} | "
+            f"| {result['env_steps']:,} | {result['updates']} | {result.get('cost_pos_weight', 10.0):g} | "
+            f"{result['safety_predictor_auc']:.3f} | "
             f"{agreement['overall']:.3f} | {agreement['balanced']:.3f} | "
             f"{result['barrier_sign_agreement_with_predicted_labels']['overall']:.3f} | "
             f"{result['eval_unsafe_steps']} / {result['eval_steps']} | {result['train_wall_s']:.0f} | "
@@ -59,9 +60,9 @@ def render() -> str:
             "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`); "
             "scored on 4 held-out episodes:",
             "",
-            "| env steps | updates | safety-predictor ROC AUC | barrier sign agreement | balanced | "
+            "| env steps | updates | cost pos weight | safety-predictor ROC AUC | barrier sign agreement | balanced | "
             "agreement with predicted labels | unsafe steps | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
