@@ -506,7 +506,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             )
             cost_returns = None
             if lagrangian:
-                imagined_costs = world_model.predict_cost(features[1:], self.cost_loss)
+                imagined_costs = self.predict_cost(features[1:])
                 cost_returns = lambda_return(imagined_costs, policy.cost_critic_target(features), discounts, self.gae_lambda)
             policy_loss, metrics = actor_loss(
                 returns,
@@ -517,7 +517,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 lagrange_multiplier=float(policy.lagrange_multiplier),
             )
             # Labels: the real cost at the start state, the safety predictor on imagined ones.
-            unsafe = world_model.predict_cost(features.detach(), self.cost_loss) > self.safety_threshold
+            unsafe = self.predict_cost(features.detach()) > self.safety_threshold
             unsafe[0] = start_unsafe
             detached = features.detach()
             # Outside the barrier mode the barrier still learns (for diagnostics) but does not shape the actor.
@@ -557,6 +557,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             metrics["lagrange_multiplier"] = policy.lagrange_multiplier.detach().clone()
         metrics["imagined_reward"] = returns[0].mean().detach()
         return metrics
+
+    def predict_cost(self, features: th.Tensor) -> th.Tensor:
+        """The safety predictor on latent features ``(..., F)``: the expected per-step cost (calibrated for the BCE
+        class weight), ``(...)``."""
+        return self.policy.world_model.predict_cost(features, self.cost_loss, pos_weight=self.cost_pos_weight)
 
     # ------------------------------------------------------------------ SB3 plumbing
 

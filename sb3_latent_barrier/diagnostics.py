@@ -59,7 +59,7 @@ def collect_latent_episodes(
     features = np.asarray(records["features"], dtype=np.float32)
     with th.no_grad():
         features_tensor = th.as_tensor(features, device=model.device)
-        predicted = policy.world_model.predict_cost(features_tensor, model.cost_loss).cpu().numpy()
+        predicted = model.predict_cost(features_tensor).cpu().numpy()
         barrier_values = policy.barrier(features_tensor).cpu().numpy()
     return LatentEpisodes(
         observations=np.asarray(records["observations"]),

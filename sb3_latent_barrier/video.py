@@ -160,7 +160,7 @@ def latent_rollout(
         with th.no_grad():
             features_tensor = th.as_tensor(features[None], device=model.device)
             barrier_value = float(policy.barrier(features_tensor)[0])
-            predicted_cost = float(policy.world_model.predict_cost(features_tensor, model.cost_loss)[0])
+            predicted_cost = float(model.predict_cost(features_tensor)[0])
         yield LatentStep(
             camera=_camera_frame(observation, key, batched),
             features=features,

@@ -20,6 +20,7 @@ Timing of one step (the action is the one that *led* to the observation)::
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch as th
@@ -434,10 +435,16 @@ class WorldModel(nn.Module):
         embeddings = self.encode(observations, batch_dims=2).transpose(0, 1)  # (B, T, E) -> (T, B, E)
         return self.rssm.observe(embeddings, actions.transpose(0, 1), is_first.transpose(0, 1))
 
-    def predict_cost(self, features: th.Tensor, cost_loss: str) -> th.Tensor:
-        """The safety predictor's expected per-step cost ``kappa_hat(s_t)`` (a probability for ``"bce"``): ``(...)``."""
+    def predict_cost(self, features: th.Tensor, cost_loss: str, pos_weight: float = 1.0) -> th.Tensor:
+        """The safety predictor's expected per-step cost ``kappa_hat(s_t)``: ``(...)``.
+
+        For ``"bce"`` a probability; a BCE trained with unsafe steps weighted ``pos_weight`` learns odds
+        ``pos_weight`` times too high, so the logit is shifted back by ``log(pos_weight)``.
+        """
         output = self.cost_head(features).squeeze(-1).float()
-        return th.sigmoid(output) if cost_loss == "bce" else output
+        if cost_loss == "bce":
+            return th.sigmoid(output - math.log(pos_weight))
+        return output
 
     def predict_reward(self, features: th.Tensor) -> th.Tensor:
         """``r_hat(s_t)``: ``(...)``."""

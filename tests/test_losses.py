@@ -270,3 +270,25 @@ def test_features_of_concatenates():
     world_model = make_world_model()
     state = world_model.rssm.initial_state(3, "cpu")
     assert features_of(state).shape == (3, world_model.features_dim)
+
+
+@pytest.mark.parametrize("pos_weight", [1.0, 10.0, 50.0])
+def test_safety_predictor_is_calibrated_for_the_class_weight(pos_weight):
+    # The class-weighted BCE optimum of a constant logit on labels with unsafe rate p has sigmoid(l) = w p / (w p + 1 - p);
+    # predict_cost shifts it back to p.
+    rate = 0.05
+    labels = (th.arange(1000) < rate * 1000).float()
+    logit = th.zeros(1, requires_grad=True)
+    optimizer = th.optim.Adam([logit], lr=0.1)
+    weights = 1.0 + (pos_weight - 1.0) * labels
+    for _ in range(600):
+        optimizer.zero_grad()
+        th.nn.functional.binary_cross_entropy_with_logits(logit.expand(1000), labels, weight=weights).backward()
+        optimizer.step()
+    world_model = make_world_model()
+    with th.no_grad():
+        last_layer = world_model.cost_head[-1]
+        last_layer.weight.zero_()
+        last_layer.bias.fill_(logit.item())
+    predicted = world_model.predict_cost(th.zeros(2, world_model.features_dim), "bce", pos_weight=pos_weight)
+    np.testing.assert_allclose(predicted.detach().numpy(), rate, rtol=0.02)
