@@ -74,7 +74,7 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
-    parser.add_argument("--cost-pos-weight", type=float, default=10.0, help="BCE weight of unsafe steps")
+    parser.add_argument("--cost-pos-weight", type=float, default=50.0, help="BCE weight of unsafe steps")
     parser.add_argument("--evaluate-only", action="store_true", help="re-evaluate the model saved in --out")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); 1 on a shared machine")
     args = parser.parse_args()
