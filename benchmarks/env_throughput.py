@@ -37,17 +37,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs_bullet
 from envs_bullet.camera import RENDER_SETTINGS
+from machine import cpu_model, load_average
 
 
 def machine_info() -> dict[str, Any]:
     """CPU model, core count and library versions."""
-    cpu_model = platform.processor() or "unknown"
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                cpu_model = line.split(":", 1)[1].strip()
-                break
     versions = {}
     for package in ("pybullet", "gymnasium", "numpy"):
         try:
@@ -55,9 +49,9 @@ def machine_info() -> dict[str, Any]:
         except importlib.metadata.PackageNotFoundError:
             versions[package] = "unknown"
     return {
-        "cpu_model": cpu_model,
+        "cpu_model": cpu_model(),
         "logical_cpus": os.cpu_count(),
-        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "load_average_at_start": load_average(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         **{f"{package}_version": version for package, version in versions.items()},
@@ -182,7 +176,7 @@ def main() -> None:
             f"{cpu['render_frames_per_second']:9.0f} {cpu['pixel_step_over_render']:11.2f} "
             f"({wall['pixel_step_over_render']:.2f})"
         )
-    results["machine"]["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    results["machine"]["load_average_at_end"] = load_average()
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2) + "\n")

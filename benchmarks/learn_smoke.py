@@ -29,6 +29,7 @@ from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
 
 from envs_bullet.wrappers import ActionRepeat
+from machine import cpu_model
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.diagnostics import (
     barrier_sign_agreement,
@@ -54,14 +55,7 @@ def make_env(env_id: str, seed: int, monitor_path: str | None = None) -> DummyVe
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        cpu = next(
-            line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines() if "model name" in line
-        )
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "threads": th.get_num_threads(), "torch": th.__version__, "python": platform.python_version()}
+    return {"cpu": cpu_model(), "threads": th.get_num_threads(), "torch": th.__version__, "python": platform.python_version()}
 
 
 def main() -> None:

@@ -55,6 +55,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs_bullet  # noqa: F401  (registers the SafetyBullet tasks)
 from envs_bullet.wrappers import ActionRepeat
+from machine import cpu_model, load_average
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.buffers import SequenceSamples
 
@@ -331,21 +332,14 @@ def machine_info(use_bf16: bool) -> dict[str, Any]:
     :param use_bf16: whether the default-precision agent used bf16 autocast
     :return: the machine's description
     """
-    cpu_model = platform.processor() or "unknown"
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                cpu_model = line.split(":", 1)[1].strip()
-                break
     return {
-        "cpu_model": cpu_model,
+        "cpu_model": cpu_model(),
         "logical_cpus": os.cpu_count(),
         "torch_threads": th.get_num_threads(),
         "torch_version": th.__version__,
         "cpu_capability": th.backends.cpu.get_cpu_capability(),
         "bf16_autocast": use_bf16,
-        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "load_average_at_start": load_average(),
         "python": platform.python_version(),
     }
 
