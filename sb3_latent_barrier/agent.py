@@ -24,13 +24,21 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import obs_as_tensor, polyak_update
+from stable_baselines3.common.type_aliases import (
+    GymEnv,
+    MaybeCallback,
+    RolloutReturn,
+    Schedule,
+    TrainFreq,
+    TrainFrequencyUnit,
+)
+from stable_baselines3.common.utils import obs_as_tensor, polyak_update, should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.env_util import is_wrapped
 
@@ -49,6 +57,7 @@ from sb3_latent_barrier.behavior import (
 from sb3_latent_barrier.buffers import SequenceReplayBuffer, SequenceSamples
 from sb3_latent_barrier.files import atomic_path
 from sb3_latent_barrier.policies import CnnPolicy, LatentBarrierPolicy, LatentState, MlpPolicy, MultiInputPolicy
+from sb3_latent_barrier.resume import ResetStateRecorder, capture_rng_states, restore_env_rng_states, restore_rng_states
 from sb3_latent_barrier.safety import CostMonitor, CostTracker
 from sb3_latent_barrier.world_model import ObserveOutput, RSSMState, world_model_loss
 
@@ -255,6 +264,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.precision = precision
         self.cost_tracker = CostTracker(max_episodes=stats_window_size)
         self._latent_state: LatentState | None = None
+        # Steps and episodes collected since the last update: a resumed run finishes the interrupted rollout.
+        self._rollout_progress = (0, 0)
+        # Random-number states, set only while a checkpoint is written and in a model loaded from one.
+        self._rng_states: dict[str, Any] | None = None
         if _init_setup_model:
             self._setup_model()
 
@@ -312,9 +325,15 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
 
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
-        """As SB3's, but the Monitor it adds is the cost-aware :class:`~sb3_latent_barrier.safety.CostMonitor`."""
-        if not isinstance(env, VecEnv) and monitor_wrapper and not is_wrapped(env, Monitor):
-            env = CostMonitor(env)
+        """
+        As SB3's, but the Monitor it adds is the cost-aware :class:`~sb3_latent_barrier.safety.CostMonitor`,
+        and a :class:`~sb3_latent_barrier.resume.ResetStateRecorder` lets a resumed run redraw the next episode.
+        """
+        if not isinstance(env, VecEnv):
+            if monitor_wrapper and not is_wrapped(env, Monitor):
+                env = CostMonitor(env)
+            if not is_wrapped(env, ResetStateRecorder):
+                env = ResetStateRecorder(env)
         return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
 
     # ------------------------------------------------------------------ collection
@@ -356,6 +375,61 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             rssm_state.deter, rssm_state.stoch, th.as_tensor(scaled_action, device=self.device).reshape(n_envs, -1)
         )
         return self.policy.unscale_action(scaled_action), scaled_action
+
+    def collect_rollouts(
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        train_freq: TrainFreq,
+        replay_buffer: ReplayBuffer,
+        action_noise: ActionNoise | None = None,
+        learning_starts: int = 0,
+        log_interval: int | None = None,
+    ) -> RolloutReturn:
+        """
+        SB3's collection loop with two changes that make checkpoints complete: each step is stored (and its
+        episode counted) before the callbacks run, so a checkpoint taken by a callback holds every step it
+        counts; and the steps collected since the last update are part of the model's state, so a run resumed
+        from a checkpoint taken mid-rollout updates at the same step as the run that was interrupted.
+        """
+        self.policy.set_training_mode(False)
+        assert isinstance(env, VecEnv), "You must pass a VecEnv"
+        assert train_freq.frequency > 0, "Should at least collect one step or episode."
+        if env.num_envs > 1:
+            assert train_freq.unit == TrainFrequencyUnit.STEP, "You must use only one env when doing episodic training."
+        start_steps, start_episodes = self._rollout_progress
+        num_collected_steps, num_collected_episodes = start_steps, start_episodes
+        callback.on_rollout_start()
+        while should_collect_more_steps(train_freq, num_collected_steps, num_collected_episodes):
+            actions, buffer_actions = self._sample_action(learning_starts, action_noise, env.num_envs)
+            new_obs, rewards, dones, infos = env.step(actions)
+            self.num_timesteps += env.num_envs
+            num_collected_steps += 1
+            self._update_info_buffer(infos, dones)
+            self._store_transition(replay_buffer, buffer_actions, new_obs, rewards, dones, infos)  # type: ignore[arg-type]
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            self._on_step()
+            for index, done in enumerate(dones):
+                if done:
+                    num_collected_episodes += 1
+                    self._episode_num += 1
+                    if action_noise is not None:
+                        action_noise.reset(**({"indices": [index]} if env.num_envs > 1 else {}))
+                    if log_interval is not None and self._episode_num % log_interval == 0:
+                        self.dump_logs()
+            self._rollout_progress = (num_collected_steps, num_collected_episodes)
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return RolloutReturn(
+                    (num_collected_steps - start_steps) * env.num_envs,
+                    num_collected_episodes - start_episodes,
+                    continue_training=False,
+                )
+        callback.on_rollout_end()
+        self._rollout_progress = (0, 0)
+        return RolloutReturn(
+            (num_collected_steps - start_steps) * env.num_envs, num_collected_episodes - start_episodes, continue_training=True
+        )
 
     def _store_transition(
         self,
@@ -608,7 +682,16 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 self.replay_buffer.truncate_last_trajectory()
         if reset_num_timesteps:
             self.cost_tracker = CostTracker(max_episodes=self._stats_window_size)
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+            self._rollout_progress = (0, 0)
+        resumed_states = None if reset_num_timesteps else self._rng_states
+        self._rng_states = None
+        if resumed_states is not None and self._last_obs is None:
+            restore_env_rng_states(self.env, resumed_states)  # type: ignore[arg-type]
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if resumed_states is not None:
+            # Continue every random stream where the checkpoint left it (see ``save``).
+            restore_rng_states(self, resumed_states)
+        return result
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
@@ -620,15 +703,25 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         exclude: Iterable[str] | None = None,
         include: Iterable[str] | None = None,
     ) -> None:
-        """SB3's ``save``, written atomically: a kill during the save leaves the previous file intact."""
-        if isinstance(path, io.BufferedIOBase):
-            super().save(path, exclude=exclude, include=include)
-            return
-        final = pathlib.Path(path)
-        if final.suffix == "":
-            final = final.with_suffix(".zip")  # as SB3 names it
-        with atomic_path(final) as temporary:
-            super().save(temporary, exclude=exclude, include=include)
+        """
+        SB3's ``save``, written atomically: a kill during the save leaves the previous file intact.
+
+        The file also holds the state of every random generator the run draws from (see
+        :func:`~sb3_latent_barrier.resume.capture_rng_states`); ``learn(..., reset_num_timesteps=False)`` on the
+        loaded model continues them, so a run resumed from a checkpoint matches the uninterrupted one.
+        """
+        self._rng_states = capture_rng_states(self)
+        try:
+            if isinstance(path, io.BufferedIOBase):
+                super().save(path, exclude=exclude, include=include)
+                return
+            final = pathlib.Path(path)
+            if final.suffix == "":
+                final = final.with_suffix(".zip")  # as SB3 names it
+            with atomic_path(final) as temporary:
+                super().save(temporary, exclude=exclude, include=include)
+        finally:
+            self._rng_states = None
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """SB3's ``save_replay_buffer``, written atomically."""
