@@ -120,9 +120,12 @@ def test_config_files_cover_every_task(name: str) -> None:
         assert entry["n_timesteps"] == (2e6 if env_id == "SafetyBullet/DoggoGoal1-v0" else 1e6)
         assert entry["env_kwargs"]["obs_type"] == "pixels"
         assert entry["policy"] == "CnnPolicy"
-        assert entry["env_wrapper"] == [{"envs_bullet.wrappers.ActionRepeat": {"repeat": 2}}]
+        action_repeat = {"envs_bullet.wrappers.ActionRepeat": {"repeat": 2}}
         if name == "latent_barrier":
+            assert entry["env_wrapper"] == [action_repeat, "sb3_latent_barrier.resume.ResetStateRecorder"]
             assert entry["episode_length"] == 500
+        else:
+            assert entry["env_wrapper"] == [action_repeat]
         if name != "ppo":
             assert entry["cost_limit"] == 25.0
 
@@ -144,7 +147,7 @@ def test_zoo_train_end_to_end(algo: str, tmp_path: Path) -> None:
     saved = run / "SafetyBullet-PointGoal1-v0.zip"
     assert saved.is_file()
     config = yaml.load((run / "SafetyBullet-PointGoal1-v0" / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
-    assert dict(config)["env_wrapper"] == [{"envs_bullet.wrappers.ActionRepeat": {"repeat": 2}}]
+    assert dict(config)["env_wrapper"][0] == {"envs_bullet.wrappers.ActionRepeat": {"repeat": 2}}
     model: Any = (PPO if algo == "ppo" else ALGORITHMS[algo]).load(saved)
     assert model.num_timesteps >= 128
     assert model.observation_space.shape == (3, 64, 64)  # pixels, channel-first after rl_zoo3's VecTransposeImage

@@ -13,6 +13,7 @@ pixel-task-defaults: &defaults
   env_wrapper:
     - envs_bullet.wrappers.ActionRepeat:
         repeat: 2                       # paper's code, LAMBDA, Safe-SLAC: action repeat 2 (costs summed)
+    - sb3_latent_barrier.resume.ResetStateRecorder  # a resumed run redraws the episode it would have started
   episode_length: 500                   # 1000 simulator steps / action repeat 2
   learning_rate: !!float 6e-4           # Dreamer world-model learning rate (paper's code: 1e-4, later 1e-5)
   actor_learning_rate: !!float 8e-5     # paper's code: actor + barrier
