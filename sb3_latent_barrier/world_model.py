@@ -472,7 +472,7 @@ def world_model_loss(
     kl_scale: float = 1.0,
     kl_balance: float | None = None,
     cost_loss: str = "bce",
-    cost_pos_weight: float = 10.0,
+    cost_pos_weight: float = 50.0,
     cost_scale: float = 1.0,
 ) -> tuple[th.Tensor, dict[str, th.Tensor], ObserveOutput]:
     """Eq. ``latent_loss``: KL(q || p) + reward loss + safety-predictor loss + reconstruction, in one pass.

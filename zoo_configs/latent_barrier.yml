@@ -34,6 +34,7 @@ pixel-task-defaults: &defaults
   cost_limit: 25.0                      # Safety Gym (only the 'lagrangian' mode reads it)
   exploration_noise: 0.1                # paper's code
   free_nats: 3.0                        # PlaNet / Dreamer / paper's code
+  cost_pos_weight: 50.0                 # BCE weight of unsafe steps (Safe-SLAC / LAMBDA / SafeDreamer: x10-x100)
   max_grad_norm: 100.0                  # paper's code
   precision: 'auto'                     # bf16 autocast where the hardware has fast bf16
   policy_kwargs: "dict(cnn_depth=32, deter_size=200, stoch_size=30, hidden_size=200)"  # paper's code / PlaNet
