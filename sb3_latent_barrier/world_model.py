@@ -181,8 +181,14 @@ class ConvDecoder(nn.Module):
 
     def forward(self, features: th.Tensor) -> th.Tensor:
         """``(N, F)`` -> ``(N, C, H, W)`` in normalised pixel units."""
-        hidden = self.input_layer(features).view(-1, 32 * self.depth, 1, 1)
-        images = self.net(hidden)  # (N, C, 64, 64)
+        hidden = self.input_layer(features)
+        # The first transposed convolution sees a 1 x 1 input: it is exactly a matmul with its weight
+        # (C_in, C_out * k * k), which runs on the fast GEMM path instead of the slow transposed-conv one.
+        first = self.net[0]
+        assert isinstance(first, nn.ConvTranspose2d) and first.bias is not None
+        _, out_channels, kernel, _ = first.weight.shape
+        spatial = th.matmul(hidden, first.weight.flatten(1)).view(-1, out_channels, kernel, kernel)
+        images = self.net[1:](spatial + first.bias.view(1, -1, 1, 1))  # (N, C, 64, 64)
         if images.shape[-2:] != self.image_shape[1:]:
             images = F.interpolate(images, size=self.image_shape[1:], mode="bilinear", align_corners=False)
         return images

@@ -6,6 +6,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch as th
+
+from sb3_latent_barrier.world_model import ConvDecoder
+
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "update_throughput.py"
 
 TOP_LEVEL_NUMBERS = (
@@ -84,3 +88,16 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
         assert key in machine, key
     assert machine["torch_threads"] == results["settings"]["threads"]
     assert isinstance(machine["bf16_autocast"], bool)
+
+
+def test_decoder_first_layer_as_matmul_is_the_transposed_convolution():
+    """The decoder computes its 1 x 1-input transposed convolution as a matmul: same values, same gradients."""
+    th.manual_seed(0)
+    decoder = ConvDecoder(40, (3, 64, 64), depth=4)
+    features = th.randn(5, 40, requires_grad=True)
+    fast = decoder(features)
+    (fast_grad,) = th.autograd.grad(fast.square().sum(), features)
+    plain = decoder.net(decoder.input_layer(features).view(-1, 32 * 4, 1, 1))
+    (plain_grad,) = th.autograd.grad(plain.square().sum(), features)
+    th.testing.assert_close(fast, plain)
+    th.testing.assert_close(fast_grad, plain_grad)
