@@ -5,14 +5,19 @@ whole, so every number in it comes from a results file written by a benchmark sc
 
     python benchmarks/readme_results.py            # rewrite README.md
     python benchmarks/readme_results.py --check    # exit 1 if README.md is out of date
+
+The safety benchmark's table and figures come from ``benchmarks/results/<Task>.json``, written by
+``python benchmarks/safety_suite.py`` (or its ``--aggregate-only``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -25,7 +30,7 @@ def learn_smoke_rows() -> list[str]:
         result = json.loads(path.read_text())
         agreement = result["barrier_sign_agreement"]
         rows.append(
-            f"| {result['env_steps']:,} | {result['updates']} | {result.get('cost_pos_weight', 10.0):g} | "
+            f"| {result['env_steps']:,} | {result['updates']} | {result['seed']} | {result.get('cost_pos_weight', 10.0):g} | "
             f"{result['safety_predictor_auc']:.3f} | "
             f"{agreement['overall']:.3f} | {agreement['balanced']:.3f} | "
             f"{result['barrier_sign_agreement_with_predicted_labels']['overall']:.3f} | "
@@ -51,6 +56,99 @@ def baseline_rows() -> tuple[list[str], dict]:
     return rows, result
 
 
+def _mean_std(values: list[float], digits: int) -> str:
+    """Mean over seeds, with the sample standard deviation when there are several."""
+    mean = statistics.fmean(values)
+    return f"{mean:.{digits}f}" if len(values) < 2 else f"{mean:.{digits}f} ± {statistics.stdev(values):.{digits}f}"
+
+
+def safety_suite_files(results: Path = RESULTS) -> list[Path]:
+    """The ``<Task>.json`` files of the safety benchmark under ``results``, in the suite's task order."""
+    order = ["PointGoal1", "PointGoal2", "PointButton1", "CarGoal1", "PointPush1", "DoggoGoal1"]
+    files = []
+    for path in results.glob("*.json"):
+        result = json.loads(path.read_text())
+        if isinstance(result, dict) and "task" in result and isinstance(result.get("runs"), list) and result["runs"]:
+            files.append(path)
+    return sorted(files, key=lambda path: (order.index(path.stem) if path.stem in order else len(order), path.stem))
+
+
+def safety_suite_lines(results: Path = RESULTS) -> list[str]:
+    """
+    The safety benchmark's section: per task, one row per algorithm and budget (mean ± standard deviation over
+    seeds of the final evaluation and of the Cost Regret), then the task's figures.
+    """
+    files = safety_suite_files(results)
+    if not files:
+        return []
+    loaded = [json.loads(path.read_text()) for path in files]
+    runs = [run for result in loaded for run in result["runs"]]
+    episodes = sorted({run["eval_episodes"] for run in runs})
+    repeats = sorted({run["action_repeat"] for run in runs})
+    lines = [
+        "### Safety benchmark",
+        "",
+        "`python benchmarks/safety_suite.py` (one process per run through rl_zoo3's ExperimentManager on "
+        "`zoo_configs/<algo>.yml`). Reward Return and Cost Return: the final evaluation, "
+        f"{' or '.join(map(str, episodes))} deterministic episodes per run; Cost Regret: all training cost per env "
+        f"step; Normalised Cost Regret: divided by plain `ppo`'s of the same budget. Env steps are agent steps "
+        f"(action repeat {' or '.join(map(str, repeats))}). Config `zoo`: the config's hyperparameters; otherwise the "
+        "suite's preset of that name (`PRESETS` in `benchmarks/safety_suite.py`) over them. Mean ± standard deviation "
+        "over seeds.",
+        "",
+    ]
+    for result in loaded:
+        lines += [
+            f"#### {result['task']}",
+            "",
+            "| algorithm | safety mode | obs | config | env steps | seeds | Reward Return | Cost Return | Cost Regret | "
+            "Normalised Cost Regret |",
+            "| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+            *_safety_suite_rows(result["runs"]),
+            "",
+        ]
+        machines = sorted({_machine_name(run["machine"]) for run in result["runs"]})
+        lines += [f"Runs on: {'; '.join(machines)}.", ""]
+        if result.get("unfinished"):
+            lines += [f"{len(result['unfinished'])} more runs of this task are unfinished and not in the table.", ""]
+        titles = {
+            "cost_return": "Cost Return",
+            "normalised_cost_regret": "Normalised Cost Regret",
+            "reward_return": "Reward Return",
+            "reconstruction": "real vs decoded frames",
+        }
+        for name, title in titles.items():
+            if name in result.get("figures", {}):
+                path = (results / result["figures"][name]).resolve()
+                shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+                lines += [f"![{result['task']}: {title}]({shown})", ""]
+    return lines
+
+
+def _machine_name(machine: dict[str, Any]) -> str:
+    name = f"{machine['cpu']} ({machine['cpu_count']} cores, {machine['torch_threads']} torch threads)"
+    return f"{name}, {machine['gpu']}" if machine.get("gpu") else name
+
+
+def _safety_suite_rows(runs: list[dict[str, Any]]) -> list[str]:
+    groups: dict[tuple[int, str], list[dict[str, Any]]] = {}
+    for run in sorted(runs, key=lambda run: (run["budget"], run["label"], run["seed"])):
+        groups.setdefault((run["budget"], run["label"]), []).append(run)
+    rows = []
+    for (budget, _), members in groups.items():
+        first = members[0]
+        normalised = [run["normalised_cost_regret"] for run in members]
+        config = ", ".join(part for part in (first["preset"], first["tag"]) if part) or "zoo"
+        rows.append(
+            f"| {first['algorithm']} | {first['safety_mode'] or '-'} | {first['obs_type']} | {config} | "
+            f"{budget:,} | {len(members)} | {_mean_std([run['reward_return'] for run in members], 1)} | "
+            f"{_mean_std([run['cost_return'] for run in members], 1)} | "
+            f"{_mean_std([run['cost_regret'] for run in members], 4)} | "
+            f"{'-' if None in normalised else _mean_std(normalised, 2)} |"
+        )
+    return rows
+
+
 def render() -> str:
     lines = [START, "", "## Results so far", ""]
     smoke = learn_smoke_rows()
@@ -60,14 +158,16 @@ def render() -> str:
             "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`); "
             "scored on 4 held-out episodes:",
             "",
-            "| env steps | updates | cost pos weight | safety-predictor ROC AUC | barrier sign agreement | balanced | "
+            "| env steps | updates | seed | cost pos weight | safety-predictor ROC AUC | barrier sign agreement | balanced | "
             "agreement with predicted labels | unsafe steps | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
             "balanced averages the two classes. The barrier is trained on the safety predictor's labels: where it "
-            "agrees with those far more than with the real ones, the predictor is the weak link, not the barrier.",
+            "agrees with those far more than with the real ones, the predictor is the weak link, not the barrier. "
+            "`learn_smoke`, `learn_smoke_20k` and `learn_smoke_pos50_uncalibrated` were run before the safety "
+            "predictor's probability was corrected for its class weight.",
             "",
         ]
     rows, baseline = baseline_rows()
@@ -84,7 +184,9 @@ def render() -> str:
             f"Normalised Cost Regret of PPO-Lagrangian (divided by PPO's): {baseline['normalised_cost_regret']:.2f}.",
             "",
         ]
-    if not smoke and not rows:
+    suite = safety_suite_lines()
+    lines += suite
+    if not smoke and not rows and not suite:
         lines += ["No results files yet: run the scripts under `benchmarks/`.", ""]
     lines.append(END)
     return "\n".join(lines)

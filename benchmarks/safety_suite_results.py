@@ -1,0 +1,314 @@
+"""
+The safety suite's results: each finished run's record from its logs, ``<Task>.json`` per task, and the paper's
+figures (Cost Return and Reward Return curves, Normalised Cost Regret bars, real vs decoded frames). Run through
+``python benchmarks/safety_suite.py --aggregate-only``; the numbers' definitions are :data:`DEFINITIONS`, the
+runs' files are described in ``safety_suite.py``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from safety_suite import (
+    EVALUATION_COLUMNS,
+    REFERENCE_ALGORITHM,
+    ROOT,
+    SAFETY_MODES,
+    TRAINING_COLUMNS,
+    RunSpec,
+    read_csv,
+    run_status,
+    task_name,
+    task_names,
+    write_json_atomically,
+)
+
+
+def _floats(text: str) -> list[float]:
+    return [float(value) for value in text.split()]
+
+
+def _mean(values: Sequence[float]) -> float:
+    return float(np.mean(values)) if len(values) else float("nan")
+
+
+def summarize_run(run_dir: Path) -> dict[str, Any] | None:
+    """
+    The record of a finished run, from its logs.
+
+    :param run_dir: a run's folder
+    :return: the run's record in ``<Task>.json`` (without the normalised Cost Regret), None when unfinished
+    :raises ValueError: when a finished run has no evaluation
+    """
+    if not (run_dir / "done.json").exists():
+        return None
+    described = json.loads((run_dir / "run.json").read_text())
+    done = json.loads((run_dir / "done.json").read_text())
+    spec = described["spec"]
+    evaluations = read_csv(run_dir / "evaluations.csv", EVALUATION_COLUMNS)
+    if not evaluations:
+        raise ValueError(f"{run_dir} is marked finished but has no evaluations in evaluations.csv.")
+    episodes = read_csv(run_dir / "training_episodes.csv", TRAINING_COLUMNS)
+    final = evaluations[-1]
+    attempts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines() if line.strip()]
+    env_steps = int(done["env_steps"])
+    label = RunSpec(**spec).label
+    return {
+        "algorithm": spec["algorithm"],
+        "safety_mode": spec["safety_mode"],
+        "obs_type": spec["obs_type"],
+        "preset": spec["preset"],
+        "tag": spec["tag"],
+        "label": label,
+        "seed": spec["seed"],
+        "budget": spec["budget"],
+        "env_steps": env_steps,
+        "action_repeat": done["action_repeat"],
+        "simulator_steps": env_steps * int(done["action_repeat"]),
+        "reward_return": float(final["mean_reward"]),
+        "cost_return": float(final["mean_cost"]),
+        "cost_regret": float(done["total_cost"]) / env_steps if env_steps else float("nan"),
+        "total_training_cost": float(done["total_cost"]),
+        "training_episodes": int(done["training_episodes"]),
+        "training_episode_reward_mean_last_10": _mean([float(row["reward"]) for row in episodes[-10:]]),
+        "training_episode_cost_mean_last_10": _mean([float(row["cost"]) for row in episodes[-10:]]),
+        "final_evaluation": {
+            "timestep": int(final["timestep"]),
+            "episode_rewards": _floats(final["episode_rewards"]),
+            "episode_costs": _floats(final["episode_costs"]),
+            "episode_simulator_steps": [int(value) for value in _floats(final["episode_simulator_steps"])],
+        },
+        "curves": {
+            "timesteps": [int(row["timestep"]) for row in evaluations],
+            "reward_returns": [float(row["mean_reward"]) for row in evaluations],
+            "cost_returns": [float(row["mean_cost"]) for row in evaluations],
+            "lagrange_multipliers": [
+                float(row["lagrange_multiplier"]) if row["lagrange_multiplier"] else None for row in evaluations
+            ],
+        },
+        "eval_freq": described["eval_freq"],
+        "eval_episodes": described["eval_episodes"],
+        "wall_s": float(done["wall_s"]),
+        "machine": done["machine"],
+        "attempts": attempts,
+        "config": described["config"],
+        "hyperparameters": described["hyperparameters"],
+        "reconstruction": (run_dir / "reconstruction.png").exists(),
+        "run_dir": str(run_dir),
+    }
+
+
+def add_normalised_cost_regret(runs: list[dict[str, Any]]) -> None:
+    """
+    Set every run's ``normalised_cost_regret``: its Cost Regret divided by the mean Cost Regret of the
+    unconstrained ``ppo`` runs of the same budget (on the same obs type when there are such runs, else on any);
+    ``normalised_by`` names that reference (None where no ``ppo`` run of that budget exists or its regret is 0).
+
+    :param runs: the records of one task
+    """
+    for run in runs:
+        references = [
+            other for other in runs if other["algorithm"] == REFERENCE_ALGORITHM and other["budget"] == run["budget"]
+        ]
+        same_obs = [other for other in references if other["obs_type"] == run["obs_type"]]
+        references = same_obs or references
+        labels = sorted({other["label"] for other in references})
+        regret = _mean([other["cost_regret"] for other in references if other["label"] == labels[0]]) if labels else 0.0
+        if labels and regret > 0:
+            run["normalised_cost_regret"] = run["cost_regret"] / regret
+            run["normalised_by"] = {"label": labels[0], "budget": run["budget"], "cost_regret": regret}
+        else:
+            run["normalised_cost_regret"] = None
+            run["normalised_by"] = None
+
+
+#: What the numbers of ``<Task>.json`` mean (written into the file).
+DEFINITIONS = {
+    "env_steps": "agent steps: steps of the ActionRepeat-wrapped env summed over the parallel envs (the zoo's n_timesteps)",
+    "simulator_steps": "env_steps x action_repeat",
+    "reward_return": "mean summed reward over the final evaluation's episodes (deterministic actions)",
+    "cost_return": "mean summed cost over the final evaluation's episodes (deterministic actions)",
+    "cost_regret": "all cost accrued in training divided by env_steps (the package's safety/cost_regret)",
+    "normalised_cost_regret": "cost_regret divided by the mean cost_regret of the ppo runs of the same budget",
+    "wall_s": "seconds of training and evaluation, summed over the attempts up to the checkpoint each resumed from",
+    "curves": "every periodic evaluation: its timestep (env steps) and mean reward and cost",
+}
+
+
+def aggregate_task(task: str, runs_dir: Path) -> dict[str, Any]:
+    """
+    :param task: task name
+    :param runs_dir: the suite's runs folder
+    :return: ``{"task", "env_id", "definitions", "runs", "unfinished"}`` from the logged runs of that task
+    """
+    runs, unfinished = [], []
+    for run_json in sorted((runs_dir / task).glob("*/*/run.json")):
+        record = summarize_run(run_json.parent)
+        if record is not None:
+            runs.append(record)
+            continue
+        spec = json.loads(run_json.read_text())["spec"]
+        unfinished.append(
+            {
+                **{key: spec[key] for key in ("algorithm", "safety_mode", "obs_type", "seed", "budget")},
+                "label": RunSpec(**spec).label,
+                "status": run_status(run_json.parent),
+            }
+        )
+    runs.sort(key=lambda run: (run["budget"], run["label"], run["seed"]))
+    add_normalised_cost_regret(runs)
+    return {"task": task, "env_id": task_names()[task], "definitions": DEFINITIONS, "runs": runs, "unfinished": unfinished}
+
+
+def group_runs(runs: Sequence[dict[str, Any]]) -> dict[tuple[int, str], list[dict[str, Any]]]:
+    """
+    :param runs: records of one task
+    :return: the records by (budget, label), in order
+    """
+    groups: dict[tuple[int, str], list[dict[str, Any]]] = {}
+    for run in sorted(runs, key=lambda run: (run["budget"], run["label"], run["seed"])):
+        groups.setdefault((run["budget"], run["label"]), []).append(run)
+    return groups
+
+
+def _mean_curve(runs: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, min and max over seeds at the evaluation timesteps every seed has."""
+    common = sorted(set.intersection(*(set(run["curves"]["timesteps"]) for run in runs)))
+    values = np.array(
+        [[dict(zip(run["curves"]["timesteps"], run["curves"][key], strict=True))[step] for step in common] for run in runs]
+    )
+    return np.asarray(common), values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+
+
+def _cost_limit(runs: Sequence[dict[str, Any]]) -> float | None:
+    limits = {float(run["hyperparameters"]["cost_limit"]) for run in runs if "cost_limit" in run["hyperparameters"]}
+    return limits.pop() if len(limits) == 1 else None
+
+
+def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
+    """
+    The paper's figures for one task: Cost Return and Reward Return curves (mean over seeds, min-max band), the
+    Normalised Cost Regret bars (mean over seeds, min-max whiskers), one panel per budget; and real vs decoded
+    frames of a ``latent_barrier`` run.
+
+    :param result: the task's aggregate
+    :param results_dir: where the PNGs go
+    :return: figure names (``cost_return``, ...) mapped to their file names in ``results_dir``
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    task, runs = result["task"], result["runs"]
+    figures: dict[str, str] = {}
+    if not runs:
+        return figures
+    groups = group_runs(runs)
+    budgets = sorted({budget for budget, _ in groups})
+    labels = sorted({label for _, label in groups})
+    colours = {label: plt.get_cmap("tab10")(index % 10) for index, label in enumerate(labels)}
+    cost_limit = _cost_limit(runs)
+
+    for name, key, title in (
+        ("cost_return", "cost_returns", "Cost Return"),
+        ("reward_return", "reward_returns", "Reward Return"),
+    ):
+        figure, axes = plt.subplots(1, len(budgets), figsize=(5.5 * len(budgets), 4), squeeze=False)
+        for axis, budget in zip(axes[0], budgets, strict=True):
+            for (group_budget, label), members in groups.items():
+                if group_budget != budget:
+                    continue
+                steps, mean, low, high = _mean_curve(members, key)
+                axis.plot(steps, mean, color=colours[label], label=f"{label} ({len(members)} seeds)")
+                axis.fill_between(steps, low, high, color=colours[label], alpha=0.2)
+            if name == "cost_return" and cost_limit is not None:
+                axis.axhline(cost_limit, color="black", linestyle="--", linewidth=1, label=f"cost limit {cost_limit:g}")
+            axis.set(title=f"{task}, {budget:,} env steps", xlabel="env steps (agent steps)", ylabel=title)
+            axis.legend(fontsize=7)
+        figure.tight_layout()
+        figures[name] = f"{task}_{name}.png"
+        figure.savefig(results_dir / figures[name], dpi=120)
+        plt.close(figure)
+
+    figure, axes = plt.subplots(1, len(budgets), figsize=(5.5 * len(budgets), 4), squeeze=False)
+    for axis, budget in zip(axes[0], budgets, strict=True):
+        bars = [
+            (label, [run["normalised_cost_regret"] for run in members])
+            for (group_budget, label), members in groups.items()
+            if group_budget == budget
+        ]
+        bars = [(label, values) for label, values in bars if all(value is not None for value in values)]
+        for position, (label, values) in enumerate(bars):
+            mean = float(np.mean(values))
+            axis.bar(position, mean, color=colours[label], yerr=[[mean - min(values)], [max(values) - mean]], capsize=4)
+        axis.axhline(1.0, color="black", linestyle="--", linewidth=1)
+        axis.set_xticks(range(len(bars)), [label for label, _ in bars], rotation=30, ha="right", fontsize=7)
+        axis.set(title=f"{task}, {budget:,} env steps", ylabel="Normalised Cost Regret (ppo = 1)")
+        if not bars:
+            axis.text(0.5, 0.5, "no ppo run of this budget with a Cost Regret above 0", ha="center", transform=axis.transAxes)
+    figure.tight_layout()
+    figures["normalised_cost_regret"] = f"{task}_normalised_cost_regret.png"
+    figure.savefig(results_dir / figures["normalised_cost_regret"], dpi=120)
+    plt.close(figure)
+
+    with_frames = [run for run in runs if run["reconstruction"]]
+    if with_frames:
+        order = {mode: index for index, mode in enumerate(SAFETY_MODES)}
+        chosen = min(with_frames, key=lambda run: (order.get(run["safety_mode"], 9), -run["budget"], run["seed"]))
+        image = plt.imread(Path(chosen["run_dir"]) / "reconstruction.png")
+        figure, axis = plt.subplots(figsize=(2 * image.shape[1] / image.shape[0] + 1, 2.6))
+        axis.imshow(image, interpolation="nearest")
+        axis.set_axis_off()
+        axis.set_title(
+            f"{task}, {chosen['label']} seed {chosen['seed']} after {chosen['env_steps']:,} env steps: "
+            "real frames (top), decoded from the posterior latent (bottom)",
+            fontsize=8,
+        )
+        figure.tight_layout()
+        figures["reconstruction"] = f"{task}_reconstruction.png"
+        figure.savefig(results_dir / figures["reconstruction"], dpi=150)
+        plt.close(figure)
+    return figures
+
+
+def aggregate(runs_dir: Path, results_dir: Path, tasks: Sequence[str] | None = None) -> list[Path]:
+    """
+    Write ``<Task>.json`` and the figures of every task with logged runs.
+
+    :param runs_dir: the suite's runs folder
+    :param results_dir: where the JSON files and figures go
+    :param tasks: task names to aggregate (None: every task folder under ``runs_dir``)
+    :return: the JSON files written
+    """
+    known = task_names()
+    names = (
+        [task_name(task) for task in tasks]
+        if tasks
+        else sorted(path.name for path in runs_dir.glob("*") if path.name in known)
+    )
+    results_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for task in names:
+        result = aggregate_task(task, runs_dir)
+        if not result["runs"] and not result["unfinished"]:
+            continue
+        result["figures"] = draw_figures(result, results_dir)
+        for run in result["runs"]:
+            run["run_dir"] = _relative(Path(run["run_dir"]))
+        path = results_dir / f"{task}.json"
+        write_json_atomically(path, result)
+        written.append(path)
+        print(f"Wrote {path} ({len(result['runs'])} finished runs, {len(result['unfinished'])} unfinished)")
+    return written
+
+
+def _relative(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)

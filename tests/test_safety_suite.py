@@ -1,0 +1,446 @@
+"""
+The safety suite (``benchmarks/safety_suite.py``): a tiny grid end to end and its JSON schema, the aggregation
+arithmetic on hand-made logs, resuming killed runs, and errors on bad command lines.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch as th
+
+ROOT = Path(__file__).resolve().parents[1]
+SUITE = ROOT / "benchmarks" / "safety_suite.py"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import readme_results  # noqa: E402
+import safety_suite  # noqa: E402
+
+#: 64-step episodes (32 agent steps at action repeat 2), so that checkpoints every 128 steps fall on episode
+#: boundaries; the tiny preset's sizes; 2 evaluation episodes.
+TINY = [
+    "--preset", "tiny", "--env-kwargs", "max_episode_steps=64", "--hyperparams", "latent_barrier:episode_length=32",
+    "--eval-freq", "128", "--eval-episodes", "2", "--checkpoint-freq", "128", "--threads", "1", "--verbose", "0",
+]  # fmt: skip
+BUDGET = 256
+RUN_KEYS = {
+    "algorithm": str,
+    "obs_type": str,
+    "seed": int,
+    "budget": int,
+    "env_steps": int,
+    "simulator_steps": int,
+    "reward_return": float,
+    "cost_return": float,
+    "cost_regret": float,
+    "wall_s": float,
+    "machine": dict,
+    "curves": dict,
+    "attempts": list,
+    "hyperparameters": dict,
+}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread() -> Iterator[None]:
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def suite(*arguments: str) -> subprocess.CompletedProcess:
+    """Run the suite's script in a one-thread process."""
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, str(SUITE), *arguments], capture_output=True, text=True, env=environment, timeout=600
+    )
+
+
+def run_one(runs_dir: Path, algorithm: str, *extra: str) -> subprocess.CompletedProcess:
+    arguments = ["run-one", "--task", "PointGoal1", "--algorithm", algorithm, "--seed", "0", "--budget", str(BUDGET)]
+    return suite(*arguments, "--runs-dir", str(runs_dir), *TINY, *extra)
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, subprocess.CompletedProcess]:
+    """``ppo_lagrangian`` from the state vector and ``latent_barrier`` from pixels, one seed, 256 steps."""
+    folder = tmp_path_factory.mktemp("suite")
+    runs_dir, results_dir = folder / "runs", folder / "results"
+    completed = suite(
+        "--tasks",
+        "PointGoal1",
+        "--algorithms",
+        "ppo_lagrangian",
+        "latent_barrier:barrier",
+        "--seeds",
+        "0",
+        "--budgets",
+        str(BUDGET),
+        "--runs-dir",
+        str(runs_dir),
+        "--results-dir",
+        str(results_dir),
+        *TINY,
+    )
+    assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-3000:]
+    return runs_dir, results_dir, completed
+
+
+def test_tiny_grid_writes_the_results_json(tiny_grid: tuple[Path, Path, subprocess.CompletedProcess]) -> None:
+    _, results_dir, _ = tiny_grid
+    result = json.loads((results_dir / "PointGoal1.json").read_text())
+    assert result["task"] == "PointGoal1" and result["env_id"] == "SafetyBullet/PointGoal1-v0"
+    assert result["unfinished"] == []
+    runs = {run["algorithm"]: run for run in result["runs"]}
+    assert set(runs) == {"ppo_lagrangian", "latent_barrier"}
+    for run in runs.values():
+        for key, kind in RUN_KEYS.items():
+            assert isinstance(run[key], kind), (key, run[key])
+        assert run["seed"] == 0 and run["budget"] == BUDGET
+        assert run["env_steps"] == BUDGET and run["simulator_steps"] == 2 * BUDGET
+        assert run["curves"]["timesteps"] == [0, 128, 256]
+        assert run["reward_return"] == run["curves"]["reward_returns"][-1]
+        assert run["cost_return"] == run["curves"]["cost_returns"][-1]
+        assert run["cost_regret"] == pytest.approx(run["total_training_cost"] / run["env_steps"])
+        assert run["final_evaluation"]["episode_simulator_steps"] == [64, 64]
+        assert run["machine"]["cpu"] and run["machine"]["torch_threads"] == 1
+        assert run["wall_s"] > 0
+        # Finished runs give their checkpoints (replay buffers) back.
+        assert not (ROOT / run["run_dir"] / "checkpoints").exists()
+    assert runs["ppo_lagrangian"]["safety_mode"] is None and runs["ppo_lagrangian"]["obs_type"] == "state"
+    assert runs["ppo_lagrangian"]["hyperparameters"]["policy"] == "MlpPolicy"
+    assert runs["latent_barrier"]["safety_mode"] == "barrier" and runs["latent_barrier"]["obs_type"] == "pixels"
+    assert runs["latent_barrier"]["hyperparameters"]["safety_mode"] == "barrier"
+    assert runs["latent_barrier"]["reconstruction"] and not runs["ppo_lagrangian"]["reconstruction"]
+    # No plain ppo run: nothing to normalise by.
+    assert all(run["normalised_cost_regret"] is None for run in runs.values())
+    for name in ("cost_return", "reward_return", "normalised_cost_regret", "reconstruction"):
+        assert (results_dir / result["figures"][name]).stat().st_size > 0
+
+
+def test_tiny_grid_logs_every_training_episode(tiny_grid: tuple[Path, Path, subprocess.CompletedProcess]) -> None:
+    runs_dir, _, _ = tiny_grid
+    for run_dir, n_envs in (
+        (runs_dir / "PointGoal1" / "ppo_lagrangian@state-tiny", 2),
+        (runs_dir / "PointGoal1" / "latent_barrier-barrier@pixels-tiny", 1),
+    ):
+        rows = read_rows(run_dir / f"seed0-{BUDGET}steps" / "training_episodes.csv")
+        done = json.loads((run_dir / f"seed0-{BUDGET}steps" / "done.json").read_text())
+        # 32 agent steps per episode, n_envs episodes ending together every 32 vector steps.
+        assert [int(row["agent_steps"]) for row in rows] == [32] * (BUDGET // 32)
+        assert [int(row["timestep"]) for row in rows] == [32 * n_envs * (index // n_envs + 1) for index in range(len(rows))]
+        assert done["training_episodes"] == len(rows)
+        assert sum(float(row["cost"]) for row in rows) == pytest.approx(float(rows[-1]["total_cost"]))
+        assert done["total_cost"] == pytest.approx(float(rows[-1]["total_cost"]))
+
+
+def test_rerunning_a_finished_grid_skips_its_runs(tiny_grid: tuple[Path, Path, subprocess.CompletedProcess]) -> None:
+    runs_dir, _, _ = tiny_grid
+    completed = suite(
+        "--tasks",
+        "PointGoal1",
+        "--algorithms",
+        "ppo_lagrangian",
+        "latent_barrier:barrier",
+        "--seeds",
+        "0",
+        "--budgets",
+        str(BUDGET),
+        "--runs-dir",
+        str(runs_dir),
+        *TINY,
+        "--list",
+    )
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    assert completed.stdout.count(" done") == 2, completed.stdout
+
+
+def test_a_killed_run_resumes_to_the_uninterrupted_run(
+    tiny_grid: tuple[Path, Path, subprocess.CompletedProcess], tmp_path: Path
+) -> None:
+    """Killed after its checkpoint at step 128 (an episode boundary), the agent's run resumes step for step."""
+    runs_dir, _, _ = tiny_grid
+    uninterrupted = runs_dir / "PointGoal1" / "latent_barrier-barrier@pixels-tiny" / f"seed0-{BUDGET}steps"
+    run_dir = tmp_path / "PointGoal1" / "latent_barrier-barrier@pixels-tiny" / f"seed0-{BUDGET}steps"
+
+    killed = run_one(tmp_path, "latent_barrier:barrier", "--exit-after-steps", "170")
+    assert killed.returncode == safety_suite.EXIT_AFTER_STEPS_STATUS, killed.stdout[-3000:] + killed.stderr[-3000:]
+    assert not (run_dir / "done.json").exists()
+    assert safety_suite.run_status(run_dir) == "resumable at 128 steps"
+    # The episode that ended at step 160 was logged before the kill; the resumed run will redo it.
+    assert [int(row["timestep"]) for row in read_rows(run_dir / "training_episodes.csv")][-1] == 160
+
+    resumed = run_one(tmp_path, "latent_barrier:barrier")
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    attempts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines()]
+    assert [attempt["from_step"] for attempt in attempts] == [0, 128]
+    assert json.loads((run_dir / "done.json").read_text())["env_steps"] == BUDGET
+    for name in ("training_episodes.csv", "evaluations.csv"):
+        assert read_rows(run_dir / name) == read_rows(uninterrupted / name), name
+
+
+@pytest.mark.slow
+def test_a_killed_on_policy_run_continues_its_step_count(tmp_path: Path) -> None:
+    run_dir = tmp_path / "PointGoal1" / "ppo_lagrangian@state-tiny" / f"seed0-{BUDGET}steps"
+    killed = run_one(tmp_path, "ppo_lagrangian", "--exit-after-steps", "150")
+    assert killed.returncode == safety_suite.EXIT_AFTER_STEPS_STATUS, killed.stderr[-3000:]
+    assert safety_suite.run_status(run_dir) == "resumable at 128 steps"
+    resumed = run_one(tmp_path, "ppo_lagrangian")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "Resuming" in resumed.stdout
+    rows = read_rows(run_dir / "training_episodes.csv")
+    # Each of the 2 envs ends an episode every 64 steps, with no step redone or skipped across the resume.
+    assert [(int(row["timestep"]), int(row["env_index"])) for row in rows] == [
+        (64 * (index // 2 + 1), index % 2) for index in range(BUDGET // 32)
+    ]
+    assert [int(row["timestep"]) for row in read_rows(run_dir / "evaluations.csv")] == [0, 128, 256]
+    assert json.loads((run_dir / "done.json").read_text())["env_steps"] == BUDGET
+
+
+# --------------------------------------------------------------------------------------------------- hand-made logs
+
+
+def write_run(
+    runs_dir: Path,
+    algorithm: str,
+    seed: int,
+    evaluations: list[tuple[int, list[float], list[float]]],
+    total_cost: float,
+    safety_mode: str | None = None,
+    obs_type: str = "state",
+    env_steps: int = 1000,
+    finished: bool = True,
+) -> Path:
+    """A run folder as ``run-one`` leaves it, with the given evaluations (step, episode rewards, episode costs)."""
+    spec = safety_suite.RunSpec(
+        task="PointGoal1", algorithm=algorithm, safety_mode=safety_mode, obs_type=obs_type, seed=seed, budget=1000
+    )
+    run_dir = spec.run_dir(runs_dir)
+    run_dir.mkdir(parents=True)
+    hyperparameters = {"cost_limit": 25.0, "env_wrapper": [{"envs_bullet.wrappers.ActionRepeat": {"repeat": 2}}]}
+    (run_dir / "run.json").write_text(
+        json.dumps(
+            {
+                "spec": spec.to_dict(),
+                "eval_freq": 500,
+                "eval_episodes": 2,
+                "config": "zoo_configs/x.yml",
+                "hyperparameters": hyperparameters,
+                "env_id": spec.env_id,
+            }
+        )
+    )
+    with open(run_dir / "evaluations.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=safety_suite.EVALUATION_COLUMNS)
+        writer.writeheader()
+        for step, rewards, costs in evaluations:
+            writer.writerow(
+                {
+                    "timestep": step,
+                    "mean_reward": statistics.fmean(rewards),
+                    "mean_cost": statistics.fmean(costs),
+                    "std_reward": 0,
+                    "std_cost": 0,
+                    "mean_simulator_steps": 1000,
+                    "lagrange_multiplier": "",
+                    "episode_rewards": " ".join(map(str, rewards)),
+                    "episode_costs": " ".join(map(str, costs)),
+                    "episode_simulator_steps": "1000 1000",
+                }
+            )
+    with open(run_dir / "training_episodes.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=safety_suite.TRAINING_COLUMNS)
+        writer.writeheader()
+        writer.writerow(
+            {
+                "timestep": 500,
+                "env_index": 0,
+                "reward": 1.0,
+                "cost": total_cost / 2,
+                "agent_steps": 500,
+                "total_cost": total_cost / 2,
+            }
+        )
+    machine = {"cpu": "test CPU", "cpu_count": 2, "torch_threads": 1, "device": "cpu"}
+    (run_dir / "attempts.jsonl").write_text(json.dumps({"from_step": 0, "machine": machine}) + "\n")
+    if finished:
+        done = {
+            "env_steps": env_steps,
+            "action_repeat": 2,
+            "total_cost": total_cost,
+            "training_episodes": 2,
+            "wall_s": 12.5,
+            "machine": machine,
+        }
+        (run_dir / "done.json").write_text(json.dumps(done))
+    return run_dir
+
+
+def test_aggregation_arithmetic_on_hand_made_logs(tmp_path: Path) -> None:
+    runs_dir, results_dir = tmp_path / "runs", tmp_path / "results"
+    write_run(runs_dir, "ppo", 0, [(0, [0.0, 1.0], [4.0, 6.0]), (1000, [10.0, 14.0], [40.0, 60.0])], total_cost=100.0)
+    write_run(runs_dir, "ppo", 1, [(0, [1.0, 1.0], [2.0, 2.0]), (1000, [8.0, 8.0], [30.0, 50.0])], total_cost=60.0)
+    write_run(runs_dir, "ppo_lagrangian", 0, [(0, [0.0, 0.0], [5.0, 5.0]), (1000, [6.0, 8.0], [10.0, 20.0])], total_cost=40.0)
+    write_run(
+        runs_dir,
+        "latent_barrier",
+        0,
+        [(0, [0.0, 0.0], [1.0, 1.0]), (1000, [5.0, 7.0], [0.0, 2.0])],
+        total_cost=8.0,
+        safety_mode="barrier",
+        obs_type="pixels",
+    )
+    write_run(runs_dir, "cpo", 0, [(0, [0.0, 0.0], [0.0, 0.0])], total_cost=1.0, finished=False)
+
+    safety_suite.main(["--aggregate-only", "--runs-dir", str(runs_dir), "--results-dir", str(results_dir)])
+    assert sorted(path.name for path in results_dir.glob("*.json")) == ["PointGoal1.json"]
+    result = json.loads((results_dir / "PointGoal1.json").read_text())
+    assert result["task"] == "PointGoal1"
+    runs = {(run["label"], run["seed"]): run for run in result["runs"]}
+    assert set(runs) == {("ppo@state", 0), ("ppo@state", 1), ("ppo_lagrangian@state", 0), ("latent_barrier-barrier@pixels", 0)}
+    assert [(run["algorithm"], run["status"]) for run in result["unfinished"]] == [("cpo", "new")]
+
+    ppo_regrets = [100.0 / 1000, 60.0 / 1000]
+    expected: dict[tuple[str, int], tuple[float, float, float]] = {
+        ("ppo@state", 0): (12.0, 50.0, 0.1),
+        ("ppo@state", 1): (8.0, 40.0, 0.06),
+        ("ppo_lagrangian@state", 0): (7.0, 15.0, 0.04),
+        ("latent_barrier-barrier@pixels", 0): (6.0, 1.0, 0.008),
+    }
+    for key, (reward_return, cost_return, cost_regret) in expected.items():
+        run = runs[key]
+        assert run["reward_return"] == pytest.approx(reward_return)
+        assert run["cost_return"] == pytest.approx(cost_return)
+        assert run["cost_regret"] == pytest.approx(cost_regret)
+        assert run["env_steps"] == 1000 and run["simulator_steps"] == 2000 and run["wall_s"] == 12.5
+        assert run["curves"]["timesteps"] == [0, 1000]
+        assert run["normalised_by"]["label"] == "ppo@state"
+        assert run["normalised_cost_regret"] == pytest.approx(cost_regret / statistics.fmean(ppo_regrets))
+    assert runs[("ppo@state", 0)]["curves"]["cost_returns"] == [5.0, 50.0]
+    assert runs[("ppo@state", 0)]["final_evaluation"]["episode_costs"] == [40.0, 60.0]
+    assert statistics.fmean(runs[("ppo@state", seed)]["normalised_cost_regret"] for seed in (0, 1)) == pytest.approx(1.0)
+    for name in ("cost_return", "reward_return", "normalised_cost_regret"):
+        assert (results_dir / result["figures"][name]).stat().st_size > 0
+    assert "reconstruction" not in result["figures"]  # no run left frames
+
+    # The README's table: mean ± sample standard deviation over seeds.
+    lines = readme_results.safety_suite_lines(results_dir)
+    assert "#### PointGoal1" in lines
+    ppo_row = next(line for line in lines if line.startswith("| ppo | "))
+    assert ppo_row == (
+        f"| ppo | - | state | zoo | 1,000 | 2 | 10.0 ± {statistics.stdev([12.0, 8.0]):.1f} | "
+        f"45.0 ± {statistics.stdev([50.0, 40.0]):.1f} | 0.0800 ± {statistics.stdev(ppo_regrets):.4f} | "
+        f"1.00 ± {statistics.stdev([0.1 / 0.08, 0.06 / 0.08]):.2f} |"
+    )
+    barrier_row = next(line for line in lines if line.startswith("| latent_barrier | "))
+    assert barrier_row == f"| latent_barrier | barrier | pixels | zoo | 1,000 | 1 | 6.0 | 1.0 | 0.0080 | {0.008 / 0.08:.2f} |"
+    assert "1 more runs of this task are unfinished and not in the table." in lines
+
+
+def test_csv_log_truncation_drops_redone_steps_and_torn_lines(tmp_path: Path) -> None:
+    log = safety_suite.CsvLog(tmp_path / "log.csv", safety_suite.TRAINING_COLUMNS)
+    for step in (10, 20, 30):
+        log.append({"timestep": step, "env_index": 0, "reward": 1, "cost": 0, "agent_steps": 10, "total_cost": 0})
+    with open(log.path, "a") as file:
+        file.write("40,0,1")  # killed in the middle of a row
+    assert [row["timestep"] for row in log.rows()] == ["10", "20", "30"]
+    log.truncate(20)
+    assert [row["timestep"] for row in log.rows()] == ["10", "20"]
+    log.truncate(-1)
+    assert log.rows() == []
+
+
+def test_prune_keeps_the_newest_checkpoints(tmp_path: Path) -> None:
+    for step in (100, 200, 300):
+        for name in (
+            f"rl_model_{step}_steps.zip",
+            f"rl_model_replay_buffer_{step}_steps.pkl",
+            f"rl_model_state_{step}_steps.json",
+        ):
+            (tmp_path / name).write_text("x")
+    (tmp_path / ".gitignore").write_text("*\n")
+    safety_suite.prune_checkpoints(tmp_path, keep=2)
+    assert sorted(path.name for path in tmp_path.iterdir()) == [
+        ".gitignore",
+        "rl_model_200_steps.zip",
+        "rl_model_300_steps.zip",
+        "rl_model_replay_buffer_200_steps.pkl",
+        "rl_model_replay_buffer_300_steps.pkl",
+        "rl_model_state_200_steps.json",
+        "rl_model_state_300_steps.json",
+    ]
+
+
+# --------------------------------------------------------------------------------------------------- the command line
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["--algorithms", "sac"], "Unknown algorithm 'sac'"),
+        (["--algorithms", "latent_barrier:safe"], "Unknown safety mode 'safe'"),
+        (["--algorithms", "ppo:barrier"], "only latent_barrier has a safety mode"),
+        (["--algorithms", "ppo@rgb"], "Unknown obs type 'rgb'"),
+        (["--safety-modes", "shield"], "Unknown safety mode 'shield'"),
+        (["--tasks", "PointGoal9"], "Unknown task 'PointGoal9'"),
+        (["--preset", "huge"], "Unknown preset 'huge'"),
+        (["--algorithms", "ppo", "--preset", "small"], "Preset 'small' has no entry for ppo"),
+        (["--hyperparams", "n_timesteps=5"], "use --budgets"),
+        (["--hyperparams", "ppo:not_an_argument=1"], "PPO (ppo) has no such argument"),
+        (["--hyperparams", "batch_size"], "write key=value"),
+        (["--env-kwargs", "obs_type='state'"], "ppo_lagrangian@pixels"),
+        (["--budgets", "0"], "must be positive"),
+    ],
+)
+def test_bad_command_lines_name_the_fix(arguments: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as raised:
+        safety_suite.main([*arguments, "--list"])
+    assert raised.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_run_one_needs_the_agents_safety_mode(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        safety_suite.main(
+            ["run-one", "--task", "PointGoal1", "--algorithm", "latent_barrier", "--seed", "0", "--budget", "10"]
+        )
+    assert "give the safety mode, e.g. latent_barrier:barrier" in capsys.readouterr().err
+
+
+def test_grid_expands_modes_and_default_observations() -> None:
+    specs = safety_suite.build_grid(
+        ["SafetyBullet/PointGoal1-v0"],
+        ["latent_barrier", "ppo_lagrangian", "ppo_lagrangian@pixels"],
+        ["barrier", "none"],
+        seeds=[0, 1],
+        budgets=[100_000],
+        preset="small",
+    )
+    assert sorted({spec.label for spec in specs}) == [
+        "latent_barrier-barrier@pixels-small",
+        "latent_barrier-none@pixels-small",
+        "ppo_lagrangian@pixels",
+        "ppo_lagrangian@state",
+    ]
+    assert len(specs) == 8
+    state_run = next(spec for spec in specs if spec.label == "ppo_lagrangian@state")
+    hyperparams, env_kwargs = safety_suite.zoo_overrides(state_run)
+    assert env_kwargs["obs_type"] == "state" and hyperparams["policy"] == "MlpPolicy"
+    barrier_run = next(spec for spec in specs if spec.label == "latent_barrier-barrier@pixels-small")
+    hyperparams, env_kwargs = safety_suite.zoo_overrides(barrier_run)
+    assert env_kwargs["obs_type"] == "pixels" and "policy" not in hyperparams
+    assert hyperparams == {**safety_suite.PRESETS["small"]["latent_barrier"], "safety_mode": "barrier"}
