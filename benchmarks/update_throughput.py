@@ -236,6 +236,21 @@ def peak_matmul_gflops(dtype: th.dtype, device: th.device, repeats: int) -> floa
     return 2.0 * PEAK_MATMUL_SIZE**3 / statistics.median(times) / 1e9
 
 
+def write_profile(model: LatentBarrierAgent, samples: SequenceSamples, path: Path, rows: int = 40) -> None:
+    """Profile one ``train_step`` (after the timed ones) and write torch.profiler's table, by self CPU time.
+
+    :param model: the agent, warmed up
+    :param samples: the batch
+    :param path: where the table goes
+    :param rows: operators listed
+    """
+    with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU], record_shapes=False) as profiler:
+        model.train_step(samples)
+    table = profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(table + "\n")
+
+
 def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     """Every per-size figure (see the module docstring).
 
@@ -248,6 +263,8 @@ def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> d
     samples = synthetic_samples(size["batch_size"], size["sequence_length"], 2, model.device, seed=args.seed)
     gflop = count_update_gflop(model, samples)  # the first warm-up update
     times = time_updates(model, samples, max(args.warmup - 1, 0), args.repeats)
+    if args.profile is not None and name == args.size_names[0]:
+        write_profile(model, samples, args.profile)
     policy_step_ms = time_policy_step(model, args.policy_steps)
     bytes_per_step = model.replay_buffer.bytes_per_step
     use_bf16 = bool(model.use_bf16)
@@ -362,6 +379,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1)")
     parser.add_argument("--device", default="cpu", help="torch device (cpu)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", type=Path, default=None,
+                        help="also profile one update of the first size (torch.profiler) and write the table here")
     parser.add_argument("--tiny", action="store_true", help="batch 2 x 8, tiny nets, 1 repeat: for the tests")
     args = parser.parse_args(argv)
     defaults = {"repeats": 1, "warmup": 1, "learn_steps": 10, "train_freq": 5, "gradient_steps": 1}

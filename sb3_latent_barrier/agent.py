@@ -538,7 +538,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
 
     def train_step(self, samples: SequenceSamples) -> dict[str, th.Tensor]:
         """One update on one batch: world model, then behaviour; returns every loss term (``train/<key>``)."""
-        with self._autocast():
+        with th.profiler.record_function("world_model_update"), self._autocast():
             model_loss, metrics, observed = world_model_loss(
                 self.policy.world_model,
                 samples.observations,
@@ -554,10 +554,12 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 cost_pos_weight=self.cost_pos_weight,
                 cost_scale=self.cost_scale,
             )
-        metrics["world_model_grad_norm"] = self._optimize(
-            self.policy.world_model_optimizer, model_loss, list(self.policy.world_model.parameters()), metrics
-        )
-        metrics.update(self._train_behavior(observed, samples.costs))
+        with th.profiler.record_function("world_model_backward"):
+            metrics["world_model_grad_norm"] = self._optimize(
+                self.policy.world_model_optimizer, model_loss, list(self.policy.world_model.parameters()), metrics
+            )
+        with th.profiler.record_function("behavior_update"):
+            metrics.update(self._train_behavior(observed, samples.costs))
         polyak_update(self.policy.critic.parameters(), self.policy.critic_target.parameters(), self.tau)
         polyak_update(self.policy.cost_critic.parameters(), self.policy.cost_critic_target.parameters(), self.tau)
         return metrics
