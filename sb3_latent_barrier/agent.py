@@ -390,16 +390,16 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         """
         SB3's collection loop with two changes that make checkpoints complete: each step is stored (and its
         episode counted) before the callbacks run, so a checkpoint taken by a callback holds every step it
-        counts; and the steps collected since the last update are part of the model's state, so a run resumed
-        from a checkpoint taken mid-rollout updates at the same step as the run that was interrupted.
+        counts (callbacks see ``model._last_obs`` already set to the step's new observation); and the steps
+        collected since the last update are part of the model's state, so a run resumed from a checkpoint taken
+        mid-rollout updates at the same step, and as often, as the run that was interrupted.
         """
         self.policy.set_training_mode(False)
         assert isinstance(env, VecEnv), "You must pass a VecEnv"
         assert train_freq.frequency > 0, "Should at least collect one step or episode."
         if env.num_envs > 1:
             assert train_freq.unit == TrainFrequencyUnit.STEP, "You must use only one env when doing episodic training."
-        start_steps, start_episodes = self._rollout_progress
-        num_collected_steps, num_collected_episodes = start_steps, start_episodes
+        num_collected_steps, num_collected_episodes = self._rollout_progress
         callback.on_rollout_start()
         while should_collect_more_steps(train_freq, num_collected_steps, num_collected_episodes):
             actions, buffer_actions = self._sample_action(learning_starts, action_noise, env.num_envs)
@@ -410,27 +410,25 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             self._store_transition(replay_buffer, buffer_actions, new_obs, rewards, dones, infos)  # type: ignore[arg-type]
             self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
             self._on_step()
+            finished_episodes = []
             for index, done in enumerate(dones):
                 if done:
                     num_collected_episodes += 1
                     self._episode_num += 1
+                    finished_episodes.append(self._episode_num)
                     if action_noise is not None:
                         action_noise.reset(**({"indices": [index]} if env.num_envs > 1 else {}))
-                    if log_interval is not None and self._episode_num % log_interval == 0:
-                        self.dump_logs()
             self._rollout_progress = (num_collected_steps, num_collected_episodes)
             callback.update_locals(locals())
             if not callback.on_step():
-                return RolloutReturn(
-                    (num_collected_steps - start_steps) * env.num_envs,
-                    num_collected_episodes - start_episodes,
-                    continue_training=False,
-                )
+                return RolloutReturn(num_collected_steps * env.num_envs, num_collected_episodes, continue_training=False)
+            # Logs are written after the callbacks, as in SB3, so what a callback records goes out with them.
+            if log_interval is not None and any(episode % log_interval == 0 for episode in finished_episodes):
+                self.dump_logs()
         callback.on_rollout_end()
         self._rollout_progress = (0, 0)
-        return RolloutReturn(
-            (num_collected_steps - start_steps) * env.num_envs, num_collected_episodes - start_episodes, continue_training=True
-        )
+        # The whole rollout's counts, also when it began before a resume (gradient_steps=-1 reads them).
+        return RolloutReturn(num_collected_steps * env.num_envs, num_collected_episodes, continue_training=True)
 
     def _store_transition(
         self,
@@ -679,8 +677,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> tuple[int, Any]:
         if reset_num_timesteps or self._last_obs is None:
-            # The envs are about to be reset: the next stored frame starts a new episode.
+            # The envs are about to be reset: the next stored frame starts a new episode, whose cost starts at 0.
             self._latent_state = None
+            self.cost_tracker.running_costs[:] = 0.0
             if isinstance(self.replay_buffer, SequenceReplayBuffer):
                 self.replay_buffer.truncate_last_trajectory()
         if reset_num_timesteps:
@@ -695,6 +694,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             # Continue every random stream where the checkpoint left it (see ``save``).
             restore_rng_states(self, resumed_states)
         return result
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """SB3's seeding; a seed set after loading wins over the random states the loaded file carried."""
+        super().set_random_seed(seed)
+        self._rng_states = None
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)
@@ -749,6 +753,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         **kwargs: Any,
     ) -> SelfLatentBarrierAgent:
         """SB3's ``load``, with an error naming the file when it is damaged or was saved by another algorithm."""
+        rng_states = None
         if not isinstance(path, io.BufferedIOBase):
             try:
                 data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=custom_objects, load_data=True)
@@ -770,7 +775,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                     f"{path} was not saved by LatentBarrierAgent (its policy is {name}); "
                     "load it with the algorithm that saved it (e.g. stable_baselines3.PPO.load)."
                 )
-        return super().load(
+            rng_states = data.get("_rng_states")
+        model = super().load(
             path,
             env=env,
             device=device,
@@ -779,6 +785,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             force_reset=force_reset,
             **kwargs,
         )
+        # Building the model reseeded the generators (set_random_seed): keep the file's states for learn().
+        model._rng_states = rng_states
+        return model
 
     def load_replay_buffer(
         self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True

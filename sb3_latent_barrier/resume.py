@@ -13,12 +13,15 @@ A run killed at any moment resumes from its newest checkpoint::
 from __future__ import annotations
 
 import pathlib
+import pickle
 import random
 import re
 import warnings
+import zipfile
 from typing import Any, NamedTuple
 
 import gymnasium as gym
+from gymnasium.utils import seeding
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -47,7 +50,11 @@ class ResetStateRecorder(gym.Wrapper):
             # Resuming: the saved generator replaces any seed the vectorised env passes on.
             base.np_random = generator_from_state(self._next_reset_state)
             self._next_reset_state, seed = None, None
-        self._state_before_reset = rng_state(base)
+        if seed is not None:
+            # A seeded reset draws from the seed's generator: that is the state to replay.
+            self._state_before_reset = dict(seeding.np_random(seed)[0].bit_generator.state)
+        else:
+            self._state_before_reset = rng_state(base)
         return self.env.reset(seed=seed, options=options)
 
     def rng_state_for_resume(self, at_episode_start: bool) -> dict[str, Any] | None:
@@ -93,7 +100,8 @@ def capture_rng_states(model: BaseAlgorithm) -> dict[str, Any]:
     """
     Everything random a run draws from, in the state it is in now: Python's, NumPy's and torch's
     global generators (CUDA's too where present), the action space's generator (warm-up actions) and,
-    for envs wrapped in :class:`ResetStateRecorder`, each env's generator.
+    for envs wrapped in :class:`ResetStateRecorder`, each env's generator (not for a closed ``SubprocVecEnv``).
+    CUDA's generators are read only once CUDA is in use.
 
     :param model: the algorithm whose run is checkpointed
     :return: the states, for :func:`restore_rng_states`
@@ -105,18 +113,26 @@ def capture_rng_states(model: BaseAlgorithm) -> dict[str, Any]:
         "action_space": dict(model.action_space.np_random.bit_generator.state),
         "envs": None,
     }
-    if th.cuda.is_available():
+    if th.cuda.is_initialized():  # never start CUDA only to read its generators
         states["cuda"] = th.cuda.get_rng_state_all()
     env = model.get_env()
-    if env is not None and all(env.env_is_wrapped(ResetStateRecorder)):
-        episode_starts = getattr(model, "_last_episode_starts", None)
-        if episode_starts is None or len(episode_starts) != env.num_envs:
-            episode_starts = np.zeros(env.num_envs, dtype=bool)
-        states["envs"] = [
-            env.env_method("rng_state_for_resume", bool(episode_starts[index]), indices=[index])[0]
-            for index in range(env.num_envs)
-        ]
+    if env is not None:
+        try:
+            states["envs"] = _env_rng_states(env, getattr(model, "_last_episode_starts", None))
+        except (OSError, EOFError, BrokenPipeError):
+            states["envs"] = None  # a closed SubprocVecEnv: the model is saved without the envs' states
     return states
+
+
+def _env_rng_states(env: VecEnv, episode_starts: np.ndarray | None) -> list[dict[str, Any] | None] | None:
+    if not all(env.env_is_wrapped(ResetStateRecorder)):
+        return None
+    if episode_starts is None or len(episode_starts) != env.num_envs:
+        episode_starts = np.zeros(env.num_envs, dtype=bool)
+    return [
+        env.env_method("rng_state_for_resume", bool(episode_starts[index]), indices=[index])[0]
+        for index in range(env.num_envs)
+    ]
 
 
 def restore_env_rng_states(env: VecEnv, states: dict[str, Any]) -> None:
@@ -169,7 +185,8 @@ def latest_checkpoint(folder: str | pathlib.Path, name_prefix: str = "rl_model")
     The newest complete checkpoint ``CheckpointCallback(save_path=folder, name_prefix=name_prefix)`` wrote:
     a model file, and the replay buffer of the same step when the newest model has one (a run killed
     between writing the model and its buffer falls back to the previous step that has both). Temporary
-    files of a save that was interrupted are ignored.
+    files of a save that was interrupted, and files torn by a save that was not atomic (a damaged zip, a
+    pickle without its end), are ignored.
 
     :param folder: the callback's ``save_path``
     :param name_prefix: the callback's ``name_prefix``
@@ -183,9 +200,9 @@ def latest_checkpoint(folder: str | pathlib.Path, name_prefix: str = "rl_model")
     models: dict[int, pathlib.Path] = {}
     buffers: dict[int, pathlib.Path] = {}
     for path in folder.iterdir():
-        if match := model_pattern.match(path.name):
+        if (match := model_pattern.match(path.name)) and _complete_zip(path):
             models[int(match.group(1))] = path
-        elif match := buffer_pattern.match(path.name):
+        elif (match := buffer_pattern.match(path.name)) and _complete_pickle(path):
             buffers[int(match.group(1))] = path
     if not models:
         return None
@@ -197,6 +214,25 @@ def latest_checkpoint(folder: str | pathlib.Path, name_prefix: str = "rl_model")
             return None
         newest = max(with_buffer)
     return Checkpoint(newest, models[newest], buffers.get(newest))
+
+
+def _complete_zip(path: pathlib.Path) -> bool:
+    """Whether ``path`` is a whole zip archive (a save torn by a kill fails the check)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return archive.testzip() is None
+    except (OSError, zipfile.BadZipFile, EOFError):
+        return False
+
+
+def _complete_pickle(path: pathlib.Path) -> bool:
+    """Whether ``path`` ends with pickle's STOP opcode (a save torn by a kill does not)."""
+    try:
+        with open(path, "rb") as file:
+            file.seek(-1, 2)
+            return file.read(1) == pickle.STOP
+    except OSError:
+        return False
 
 
 def load_checkpoint(

@@ -5,16 +5,20 @@ from __future__ import annotations
 import csv
 import os
 import pathlib
+import pickle
 import random
 import signal
 import subprocess
 import sys
+import zipfile
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_latent_barrier import LatentBarrierAgent, PPOLagrangian
 from sb3_latent_barrier.resume import Checkpoint, ResetStateRecorder, latest_checkpoint, load_checkpoint
@@ -179,9 +183,14 @@ def test_save_leaves_no_rng_state_behind(tmp_path):
 
 
 def touch(folder: pathlib.Path, *names: str) -> None:
+    """Whole checkpoint files: a one-entry zip, or a pickle."""
     folder.mkdir(parents=True, exist_ok=True)
     for name in names:
-        (folder / name).write_bytes(b"x")
+        if name.endswith(".zip"):
+            with zipfile.ZipFile(folder / name, "w") as archive:
+                archive.writestr("data", "{}")
+        else:
+            (folder / name).write_bytes(pickle.dumps({"rows": list(range(10))}))
 
 
 def test_latest_checkpoint(tmp_path):
@@ -193,6 +202,11 @@ def test_latest_checkpoint(tmp_path):
     found = latest_checkpoint(tmp_path)
     assert found == Checkpoint(100, tmp_path / "rl_model_100_steps.zip", tmp_path / "rl_model_replay_buffer_100_steps.pkl")
     assert latest_checkpoint(tmp_path, name_prefix="other") == Checkpoint(200, tmp_path / "other_200_steps.zip", None)
+    # Files torn by a save that was not atomic are skipped: a cut zip, a pickle without its end.
+    whole = (tmp_path / "rl_model_100_steps.zip").read_bytes()
+    (tmp_path / "rl_model_200_steps.zip").write_bytes(whole[: len(whole) // 2])
+    (tmp_path / "rl_model_replay_buffer_200_steps.pkl").write_bytes(pickle.dumps(list(range(100)))[:-5])
+    assert latest_checkpoint(tmp_path) == found
 
 
 def test_load_checkpoint_on_policy_and_without_buffer(tmp_path):
@@ -210,3 +224,64 @@ def test_load_checkpoint_on_policy_and_without_buffer(tmp_path):
     with pytest.raises(FileNotFoundError, match="save_replay_buffer=True"):
         load_checkpoint(LatentBarrierAgent, latest_checkpoint(tmp_path / "agent"), env=env)
 
+
+
+def test_a_seed_set_after_loading_wins(tmp_path):
+    env = gym.make("SafetyBullet/PointGoal1-v0", obs_type="state", max_episode_steps=25)
+    LatentBarrierAgent("MlpPolicy", env, seed=0, **TINY).save(tmp_path / "model")
+    loaded = LatentBarrierAgent.load(tmp_path / "model.zip", env=env)
+    assert loaded._rng_states is not None  # learn(reset_num_timesteps=False) would continue the file's streams
+    loaded.set_random_seed(123)
+    assert loaded._rng_states is None
+
+
+def test_resume_starts_the_next_episode_cost_at_zero(tmp_path):
+    env = gym.make("SafetyBullet/PointGoal1-v0", obs_type="state", max_episode_steps=25)
+    model = LatentBarrierAgent("MlpPolicy", env, seed=0, **TINY)
+    model.learn(30)
+    model.cost_tracker.running_costs[:] = 7.0  # cost of the episode open when the run stopped
+    model.save(tmp_path / "model")
+    loaded = LatentBarrierAgent.load(tmp_path / "model.zip", env=env)
+    loaded.learn(1, reset_num_timesteps=False)  # the env is reset: the open episode is gone
+    assert loaded.cost_tracker.running_costs[0] <= 1.0  # one step's cost, not 7 + it
+
+
+def test_gradient_steps_minus_one_counts_the_whole_rollout():
+    env = gym.make("SafetyBullet/PointGoal1-v0", obs_type="state", max_episode_steps=25)
+    model = LatentBarrierAgent("MlpPolicy", env, seed=0, **{**TINY, "gradient_steps": -1})
+
+    class StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.model.num_timesteps != 34
+
+    model.learn(100, callback=StopAt())
+    updates = model._n_updates
+    model.learn(6, reset_num_timesteps=False)
+    assert model._n_updates == updates + 10  # one update per step of the 10-step rollout, not of the last 6
+
+
+def test_save_after_a_subprocess_env_was_closed(tmp_path):
+    env = make_vec_env(
+        lambda: gym.make("SafetyBullet/PointGoal1-v0", obs_type="state", max_episode_steps=25),
+        n_envs=2,
+        vec_env_cls=SubprocVecEnv,
+        wrapper_class=ResetStateRecorder,
+    )
+    model = LatentBarrierAgent("MlpPolicy", env, seed=0, **TINY)
+    model.learn(10)
+    model.save(tmp_path / "open")
+    assert LatentBarrierAgent.load(tmp_path / "open.zip")._rng_states["envs"] is not None
+    env.close()  # as rl_zoo3 does before its final save
+    model.save(tmp_path / "closed")
+    assert LatentBarrierAgent.load(tmp_path / "closed.zip")._rng_states["envs"] is None
+
+
+def test_seeded_reset_records_the_seeded_generator():
+    env = ResetStateRecorder(gym.make("SafetyBullet/PointGoal1-v0", obs_type="state"))
+    first, _ = env.reset(seed=5)
+    state = env.rng_state_for_resume(at_episode_start=True)
+    other = ResetStateRecorder(gym.make("SafetyBullet/PointGoal1-v0", obs_type="state"))
+    other.reset(seed=99)
+    other.set_next_reset_rng_state(state)
+    replayed, _ = other.reset(seed=99)  # the saved state wins over the seed
+    np.testing.assert_array_equal(replayed, first)
