@@ -91,8 +91,9 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         "`python benchmarks/safety_suite.py` (one process per run through rl_zoo3's ExperimentManager on "
         "`zoo_configs/<algo>.yml`). Reward Return and Cost Return: the final evaluation, "
         f"{' or '.join(map(str, episodes))} deterministic episodes per run; Cost Regret: all training cost per env "
-        f"step; Normalised Cost Regret: divided by plain `ppo`'s of the same budget. Env steps are agent steps "
-        f"(action repeat {' or '.join(map(str, repeats))}). Config `zoo`: the config's hyperparameters; otherwise the "
+        f"step; Normalised Cost Regret: divided by plain `ppo`'s of the same budget, preset and tag. Env steps are agent "
+        f"steps (action repeat {' or '.join(map(str, repeats))}), as the runs counted them (a range where seeds differ; "
+        "on-policy runs finish their last rollout past the budget). Config `zoo`: the config's hyperparameters; otherwise the "
         "suite's preset of that name (`PRESETS` in `benchmarks/safety_suite.py`) over them. Mean ± standard deviation "
         "over seeds.",
         "",
@@ -101,9 +102,9 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         lines += [
             f"#### {result['task']}",
             "",
-            "| algorithm | safety mode | obs | config | env steps | seeds | Reward Return | Cost Return | Cost Regret | "
-            "Normalised Cost Regret |",
-            "| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| algorithm | safety mode | obs | config | budget | env steps | seeds | Reward Return | Cost Return | "
+            "Cost Regret | Normalised Cost Regret |",
+            "| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
             *_safety_suite_rows(result["runs"]),
             "",
         ]
@@ -125,6 +126,12 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
     return lines
 
 
+def _steps_range(values: list[int]) -> str:
+    """The runs' env steps: one number when the seeds agree, else ``MIN to MAX``."""
+    low, high = min(values), max(values)
+    return f"{low:,}" if low == high else f"{low:,} to {high:,}"
+
+
 def _machine_name(machine: dict[str, Any]) -> str:
     name = f"{machine['cpu']} ({machine['cpu_count']} cores, {machine['torch_threads']} torch threads)"
     return f"{name}, {machine['gpu']}" if machine.get("gpu") else name
@@ -141,7 +148,8 @@ def _safety_suite_rows(runs: list[dict[str, Any]]) -> list[str]:
         config = ", ".join(part for part in (first["preset"], first["tag"]) if part) or "zoo"
         rows.append(
             f"| {first['algorithm']} | {first['safety_mode'] or '-'} | {first['obs_type']} | {config} | "
-            f"{budget:,} | {len(members)} | {_mean_std([run['reward_return'] for run in members], 1)} | "
+            f"{budget:,} | {_steps_range([run['env_steps'] for run in members])} | {len(members)} | "
+            f"{_mean_std([run['reward_return'] for run in members], 1)} | "
             f"{_mean_std([run['cost_return'] for run in members], 1)} | "
             f"{_mean_std([run['cost_regret'] for run in members], 4)} | "
             f"{'-' if None in normalised else _mean_std(normalised, 2)} |"

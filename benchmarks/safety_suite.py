@@ -1,8 +1,9 @@
 """
 The safety benchmark of the paper's section 5 on the SafetyBullet tasks: a grid of (algorithm, task, seed,
-budget), one process per run, each built the way ``python -m sb3_latent_barrier.zoo train`` builds it (rl_zoo3's
-``ExperimentManager`` on ``zoo_configs/<algo>.yml``), checkpointed so that an interrupted run resumes where it
-stopped; then ``benchmarks/results/<Task>.json`` and the paper's figures from the logged runs.
+budget), one process per run, each model and env built as ``python -m sb3_latent_barrier.zoo train`` builds them
+(rl_zoo3's ``ExperimentManager.setup_experiment`` on ``zoo_configs/<algo>.yml``) and trained by the suite's own
+``model.learn`` call, checkpointed so that an interrupted run resumes where it stopped; then
+``benchmarks/results/<Task>.json`` and the paper's figures from the logged runs.
 
 Usage::
 
@@ -13,7 +14,7 @@ Usage::
     python benchmarks/safety_suite.py --tasks PointGoal1 --algorithms latent_barrier ppo_lagrangian@pixels \\
         --safety-modes barrier lagrangian none --preset small --seeds 0 1 2 --budgets 100000
     python benchmarks/safety_suite.py --tasks PointGoal1 --algorithms latent_barrier --list   # the grid, its state
-    python benchmarks/safety_suite.py --aggregate-only          # JSON and figures from the logged runs
+    python benchmarks/safety_suite.py --aggregate-only          # JSON and figures from the run folders
     python benchmarks/safety_suite.py run-one --task PointGoal1 --algorithm latent_barrier:none --seed 0 \\
         --budget 100000 --preset small                          # one run in this process
 
@@ -25,6 +26,16 @@ Algorithm specs are ``ALGO[:MODE][@OBS]``: ``ALGO`` a zoo name (``latent_barrier
 (``CnnPolicy``, ``MlpPolicy``, ``MultiInputPolicy``). Hyperparameters come from the zoo config, then the
 ``--preset`` (named sizes in :data:`PRESETS`), then ``--hyperparams [ALGO:]key=value`` (like rl_zoo3's ``-params``;
 values are Python literals, anything else a string that rl_zoo3 reads as it reads the config's).
+
+What is the same as ``zoo train`` and what is not: the suite hands the config, the overrides, the env id and the
+seed to rl_zoo3's ``ExperimentManager`` and takes the model and envs of its ``setup_experiment`` (the same
+hyperparameter preprocessing, env and vec-env wrappers, policy, seeding, Monitor), but it then calls
+``model.learn`` itself with its own callbacks (the training-episode log, the evaluations and the checkpoints below)
+instead of ``ExperimentManager.learn``. So the config's ``callback:`` entries are not used, nor rl_zoo3's
+``--log-interval`` (SB3's default logging interval of the algorithm applies), ``--eval-freq`` / ``EvalCallback``,
+``--save-freq``, progress bar or ``save_trained_model`` (the final model is ``final_model.zip`` of the run folder;
+rl_zoo3's log folder, ``checkpoints/zoo``, gets only its ``config.yml`` / ``args.yml``); and ``normalize`` is
+refused (see :data:`_RESERVED_KEYS`).
 
 What is counted:
 
@@ -43,20 +54,45 @@ What is counted:
 - ``wall_s``: seconds of training and evaluation summed over the attempts, each up to the checkpoint the next one
   resumed from; ``machine``: where the last attempt ran (``attempts`` lists every attempt's machine).
 
-Files of a run (``<runs-dir>/<Task>/<label>/seed<seed>-<budget>steps/``): ``run.json`` (what the run is),
+Files of a run (``<runs-dir>/<Task>/<label>/seed<seed>-<budget>steps/``): ``run.json`` (what the run is, with
+``settings_hash``, a hash of the effective hyperparameters and env settings of its first attempt),
 ``training_episodes.csv``, ``evaluations.csv``, ``attempts.jsonl``, ``stdout.log``, ``sb3_logs/`` (SB3's progress
 CSV per attempt), ``checkpoints/`` (git-ignored, deleted when the run finishes unless ``--keep-checkpoints``),
 ``final_model.zip``, ``reconstruction.png`` (``latent_barrier`` from pixels) and ``done.json`` once finished: a
 rerun skips finished runs and resumes the others from their newest checkpoint.
+
+Resuming and concurrency:
+
+- A process working on a run holds an exclusive ``flock`` on its ``.lock`` (released when the process ends, killed
+  or not; the file is removed when the run finishes). ``run-one`` on a locked run exits with status
+  :data:`RUNNING_ELSEWHERE_STATUS`; a grid skips such runs and reports them as running elsewhere, and ``--list``
+  shows them so.
+- A resumed model keeps the hyperparameters of its checkpoint, so a resume whose effective hyperparameters or env
+  settings differ from the first attempt's (say, ``zoo_configs/<algo>.yml`` edited since) is refused, naming the
+  keys: give the new configuration its own ``--tag`` (or ``--runs-dir``), or delete the run's folder to start it
+  again.
+- The envs start new episodes when a run resumes: the episodes that were open at the checkpoint it resumes from
+  are missing from ``training_episodes.csv`` (its rows stop at the checkpoint's step), while their cost up to that
+  step still counts in ``total_cost`` and ``cost_regret``. So a resumed run's ``training_episodes.csv`` can sum to
+  less cost than ``total_cost``, and ``training_episodes`` counts only the logged episodes.
+
+Aggregation: ``--aggregate-only`` (and the end of a grid) rewrites each task's ``<Task>.json`` whole, and its
+figures, from the run folders under ``--runs-dir`` only: runs logged elsewhere drop out of it. The run folders are
+the source of truth (those of the paper's numbers are committed under ``benchmarks/results/safety_suite``; their
+checkpoints are not); the JSON files and figures can always be rebuilt from them.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import csv
 import dataclasses
 import datetime
+import fcntl
+import hashlib
+import io
 import json
 import os
 import platform
@@ -179,6 +215,12 @@ EVALUATION_COLUMNS = (
 CHECKPOINT_PREFIX = "rl_model"
 #: Exit status of ``run-one --exit-after-steps`` (as a process killed by SIGKILL).
 EXIT_AFTER_STEPS_STATUS = 137
+#: Exit status of ``run-one`` when another process holds the run's lock (``EX_TEMPFAIL``).
+RUNNING_ELSEWHERE_STATUS = 75
+#: The run's lock file, and :func:`run_status` of a run whose lock is held.
+LOCK_NAME, RUNNING_ELSEWHERE = ".lock", "running elsewhere"
+#: Seeds rl_zoo3 and numpy accept.
+SEED_LIMIT = 2**32
 #: Streams of :func:`derived_seed`.
 _EVALUATION_STREAM, _RESUME_STREAM, _RECONSTRUCTION_STREAM = 1, 2, 3
 
@@ -348,9 +390,8 @@ def build_grid(
             raise ValueError(f"Unknown safety mode {mode!r}: choose among {', '.join(SAFETY_MODES)}.")
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"Unknown preset {preset!r}: choose one of {', '.join(PRESETS)}.")
-    for budget in budgets:
-        if budget < 1:
-            raise ValueError(f"Budgets are env steps and must be positive, got {budget}.")
+    names = [task_name(task) for task in tasks]
+    check_grid_values(names, seeds, budgets)
     if tag is not None and (not tag or any(character in tag for character in "/@: ")):
         raise ValueError(f"--tag {tag!r}: use a short name without '/', '@', ':' or spaces.")
     overrides = parse_assignments(hyperparams, "--hyperparams", with_algorithm=True)
@@ -361,8 +402,7 @@ def build_grid(
     if preset is not None and not any(algorithm in PRESETS[preset] for algorithm, _, _ in parsed):
         raise ValueError(f"Preset {preset!r} has no entry for {', '.join(algorithms)}: it sets {', '.join(PRESETS[preset])}.")
     specs: list[RunSpec] = []
-    for task in tasks:
-        name = task_name(task)
+    for name in names:
         for algorithm, mode, obs_type in parsed:
             modes: Sequence[str | None] = [mode] if mode else (list(safety_modes) if algorithm == "latent_barrier" else [None])
             algorithm_overrides = {**overrides.get(None, {}), **overrides.get(algorithm, {})}
@@ -388,6 +428,28 @@ def build_grid(
     if len(set(labels)) != len(labels):
         raise ValueError("The grid names a run twice: list each algorithm spec once.")
     return specs
+
+
+def check_grid_values(tasks: Sequence[str], seeds: Sequence[int], budgets: Sequence[int]) -> None:
+    """
+    :param tasks: task names
+    :param seeds: seeds
+    :param budgets: env steps per run
+    :raises ValueError: for a repeated value, a seed outside ``[0, 2**32)`` or a budget below 1, naming the fix
+    """
+    for budget in budgets:
+        if budget < 1:
+            raise ValueError(f"Budgets are env steps and must be positive, got {budget}.")
+    for seed in seeds:
+        if not 0 <= seed < SEED_LIMIT:
+            raise ValueError(f"Seed {seed} is out of range: seeds must be in [0, 2**32), e.g. --seeds 0 1 2.")
+    for kind, values in (("Task", list(tasks)), ("Seed", list(seeds)), ("Budget", list(budgets))):
+        repeated = sorted({value for value in values if values.count(value) > 1})
+        if repeated:
+            where = " (as a name or an env id)" if kind == "Task" else ""
+            raise ValueError(
+                f"{kind} {', '.join(map(str, repeated))} is given twice{where}: list each {kind.lower()} once."
+            )
 
 
 def check_hyperparameters(algorithm: str, overrides: dict[str, Any]) -> None:
@@ -451,14 +513,64 @@ def zoo_overrides(spec: RunSpec) -> tuple[dict[str, Any], dict[str, Any]]:
 def run_status(run_dir: Path) -> str:
     """
     :param run_dir: a run's folder
-    :return: ``done``, ``resumable at N steps`` or ``new``
+    :return: ``done``, ``running elsewhere`` (:data:`RUNNING_ELSEWHERE`: another process holds its lock),
+        ``resumable at N steps`` or ``new``
     """
     from sb3_latent_barrier.resume import latest_checkpoint
 
     if (run_dir / "done.json").exists():
         return "done"
+    if run_locked(run_dir):
+        return RUNNING_ELSEWHERE
     checkpoint = latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX)
     return f"resumable at {checkpoint.num_timesteps} steps" if checkpoint is not None else "new"
+
+
+class RunLockedError(RuntimeError):
+    """Another process holds the run's lock."""
+
+
+class RunMismatchError(ValueError):
+    """The run's folder holds a run of other settings."""
+
+
+def lock_run(run_dir: Path) -> int:
+    """
+    Take the run's lock: an exclusive, non-blocking ``flock`` on ``run_dir/.lock``, held until the returned
+    descriptor is closed or the process ends (killed or not).
+
+    :param run_dir: a run's folder
+    :return: the lock file's descriptor
+    :raises RunLockedError: when another process holds the lock
+    """
+    descriptor = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(descriptor)
+        raise RunLockedError(
+            f"{run_dir} is being run by another process (it holds {run_dir / LOCK_NAME}): let that one finish, or "
+            "stop it, before running this run again."
+        ) from None
+    return descriptor
+
+
+def run_locked(run_dir: Path) -> bool:
+    """
+    :param run_dir: a run's folder
+    :return: whether another process (or another descriptor of this one) holds the run's lock
+    """
+    try:
+        descriptor = os.open(run_dir / LOCK_NAME, os.O_RDONLY)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(descriptor)
+    return False
 
 
 def run_one_command(spec: RunSpec, options: argparse.Namespace) -> list[str]:
@@ -512,7 +624,8 @@ def run_one_command(spec: RunSpec, options: argparse.Namespace) -> list[str]:
 def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunSpec]:
     """
     Run every unfinished run of the grid, each in its own process (``run-one``), ``options.jobs`` at a time;
-    each process's output goes to its ``stdout.log``.
+    each process's output goes to its ``stdout.log``. Runs whose lock another process holds are skipped and
+    reported as running elsewhere (not as failures).
 
     :param specs: the runs
     :param options: the grid's options
@@ -524,25 +637,38 @@ def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunS
     pending = [spec for spec in specs if run_status(spec.run_dir(options.runs_dir)) != "done"]
     print(f"{len(specs) - len(pending)} of {len(specs)} runs already finished; {len(pending)} to run.", flush=True)
 
-    def launch(spec: RunSpec) -> RunSpec | None:
+    def launch(spec: RunSpec) -> str:
         run_dir = spec.run_dir(options.runs_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
-        print(f"[{spec.task} {spec.label} seed {spec.seed} {spec.budget} steps] {run_status(run_dir)}: starting", flush=True)
+        name = f"[{spec.task} {spec.label} seed {spec.seed} {spec.budget} steps]"
+        status = run_status(run_dir)
+        if status == RUNNING_ELSEWHERE:
+            print(f"{name} {RUNNING_ELSEWHERE} (another process holds {run_dir / LOCK_NAME}): skipped", flush=True)
+            return RUNNING_ELSEWHERE
+        print(f"{name} {status}: starting", flush=True)
         start = time.time()
         with open(run_dir / "stdout.log", "a") as log:
             completed = subprocess.run(run_one_command(spec, options), stdout=log, stderr=subprocess.STDOUT, env=environment)
+        if completed.returncode == RUNNING_ELSEWHERE_STATUS:
+            print(f"{name} {RUNNING_ELSEWHERE} (another process took {run_dir / LOCK_NAME} first): skipped", flush=True)
+            return RUNNING_ELSEWHERE
         outcome = (
             "finished" if completed.returncode == 0 else f"FAILED (exit {completed.returncode}, see {run_dir / 'stdout.log'})"
         )
-        print(
-            f"[{spec.task} {spec.label} seed {spec.seed} {spec.budget} steps] {outcome} in {time.time() - start:.0f} s",
-            flush=True,
-        )
-        return None if completed.returncode == 0 else spec
+        print(f"{name} {outcome} in {time.time() - start:.0f} s", flush=True)
+        return "finished" if completed.returncode == 0 else "failed"
 
     with ThreadPoolExecutor(max_workers=max(options.jobs, 1)) as pool:
         outcomes = list(pool.map(launch, pending))
-    return [spec for spec in outcomes if spec is not None]
+    elsewhere = [spec for spec, outcome in zip(pending, outcomes, strict=True) if outcome == RUNNING_ELSEWHERE]
+    if elsewhere:
+        print(
+            f"{len(elsewhere)} run(s) skipped, {RUNNING_ELSEWHERE}: "
+            + ", ".join(f"{spec.task} {spec.label} seed {spec.seed}" for spec in elsewhere)
+            + "; rerun the grid (or --aggregate-only) once they finish to aggregate them.",
+            flush=True,
+        )
+    return [spec for spec, outcome in zip(pending, outcomes, strict=True) if outcome == "failed"]
 
 
 # --------------------------------------------------------------------------------------------------- one run
@@ -938,14 +1064,80 @@ def reconstruction_frames(model: Any, env: Any, seed: int, n_frames: int = 8) ->
 
 def run_one(spec: RunSpec, options: argparse.Namespace) -> Path:
     """
-    Train one run to its budget, resuming from its newest checkpoint when there is one, as
-    ``python -m sb3_latent_barrier.zoo train`` would build it; write ``done.json`` at the end.
+    Train one run to its budget, resuming from its newest checkpoint when there is one, with the model and envs
+    ``python -m sb3_latent_barrier.zoo train`` would build for it; write ``done.json`` at the end. The run's lock
+    is held throughout.
 
     :param spec: the run
     :param options: ``run-one``'s options
     :return: the run's folder
-    :raises ValueError: when the folder holds a different run
+    :raises RunLockedError: when another process holds the run's lock
+    :raises RunMismatchError: when the folder holds a different run, or one whose first attempt had other
+        effective hyperparameters or env settings than this one would resume with
     """
+    run_dir = spec.run_dir(options.runs_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = lock_run(run_dir)
+    try:
+        return _run_one_locked(spec, options, run_dir)
+    finally:
+        os.close(lock)
+
+
+def settings_hash(hyperparameters: dict[str, Any], env_kwargs: dict[str, Any], env_id: str) -> str:
+    """
+    :param hyperparameters: a run's effective (unprocessed) hyperparameters: config, preset, command line
+    :param env_kwargs: its env keyword arguments
+    :param env_id: its env id
+    :return: a short hash of them, the same for the same settings
+    """
+    text = json.dumps(
+        {"env_id": env_id, "env_kwargs": env_kwargs, "hyperparameters": hyperparameters}, sort_keys=True, default=str
+    )
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def check_resumed_settings(
+    run_dir: Path, previous: dict[str, Any] | None, hyperparameters: dict[str, Any], env_kwargs: dict[str, Any], current: str
+) -> str:
+    """
+    Refuse to resume a run under other settings than its first attempt's (a resumed model keeps its checkpoint's).
+
+    :param run_dir: the run's folder
+    :param previous: its ``run.json`` (None when there is none)
+    :param hyperparameters: the effective hyperparameters now
+    :param env_kwargs: the env keyword arguments now
+    :param current: their :func:`settings_hash`
+    :return: the hash to record (the first attempt's)
+    :raises RunMismatchError: naming the keys that differ, the run's folder and the fixes
+    """
+    if previous is None:
+        return current
+    recorded = previous.get("settings_hash")
+    now = json.loads(json.dumps({"hyperparameters": hyperparameters, "env_kwargs": env_kwargs}, default=str))
+    differing = sorted(
+        {
+            f"{group}.{key}" if group == "env_kwargs" else key
+            for group in ("hyperparameters", "env_kwargs")
+            if group in previous
+            for key in set(previous[group]) | set(now[group])
+            if previous[group].get(key) != now[group].get(key)
+        }
+    )
+    # Runs logged before the hash was recorded: their hyperparameters are compared instead.
+    if (recorded is not None and recorded != current) or (recorded is None and differing):
+        shown = ", ".join(differing[:8]) + (", ..." if len(differing) > 8 else "") if differing else "unknown keys"
+        raise RunMismatchError(
+            f"{run_dir} was started with other hyperparameters or env settings than it would resume with now "
+            f"(differing: {shown}; settings hash {recorded} then, {current} now), e.g. because the zoo config was "
+            "edited since; its checkpoint would go on with the old ones. Give the new configuration its own --tag "
+            f"(or --runs-dir), or delete {run_dir} to start this run again."
+        )
+    return recorded or current
+
+
+def _run_one_locked(spec: RunSpec, options: argparse.Namespace, run_dir: Path) -> Path:
+    """:func:`run_one`, once the run's lock is held."""
     import torch as th
     from rl_zoo3.exp_manager import ExperimentManager
     from rl_zoo3.utils import ALGOS
@@ -957,14 +1149,13 @@ def run_one(spec: RunSpec, options: argparse.Namespace) -> Path:
 
     if options.threads > 0:
         th.set_num_threads(options.threads)
-    run_dir = spec.run_dir(options.runs_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     eval_freq = options.eval_freq or max(spec.budget // 10, 1)
     described = {"spec": spec.to_dict(), "eval_freq": eval_freq, "eval_episodes": options.eval_episodes}
+    previous = None
     if (run_dir / "run.json").exists():
         previous = json.loads((run_dir / "run.json").read_text())
         if {key: previous.get(key) for key in described} != json.loads(json.dumps(described, default=str)):
-            raise ValueError(
+            raise RunMismatchError(
                 f"{run_dir} holds a run with other settings ({previous['spec']}, eval every {previous.get('eval_freq')} "
                 "steps): delete that folder, or give this run another --tag or --runs-dir."
             )
@@ -996,6 +1187,16 @@ def run_one(spec: RunSpec, options: argparse.Namespace) -> Path:
         device=options.device,
         config=str(config),
     )
+    # The settings this attempt would train with (setup_experiment reads them again, and prints them).
+    with contextlib.redirect_stdout(io.StringIO()):
+        effective = dict(exp_manager.read_hyperparameters()[1])
+    checkpoint = latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX)
+    current_hash = settings_hash(effective, env_kwargs, spec.env_id)
+    recorded_hash = (
+        check_resumed_settings(run_dir, previous, effective, env_kwargs, current_hash)
+        if checkpoint is not None
+        else current_hash
+    )
     setup = exp_manager.setup_experiment()
     assert setup is not None, "setup_experiment returns None only when optimizing hyperparameters"
     model, saved_hyperparams = setup
@@ -1003,7 +1204,6 @@ def run_one(spec: RunSpec, options: argparse.Namespace) -> Path:
     # One env per evaluation episode, each seeded for it: the same layouts for every run of the seed at that step.
     eval_env = exp_manager.create_envs(options.eval_episodes, eval_env=True)
 
-    checkpoint = latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX)
     resumed_state = None
     if checkpoint is not None:
         state_path = checkpoint.model_path.with_name(f"{CHECKPOINT_PREFIX}_state_{checkpoint.num_timesteps}_steps.json")
@@ -1030,7 +1230,9 @@ def run_one(spec: RunSpec, options: argparse.Namespace) -> Path:
             **described,
             "config": str(config.relative_to(ROOT)),
             "hyperparameters": dict(saved_hyperparams),
+            "env_kwargs": env_kwargs,
             "env_id": spec.env_id,
+            "settings_hash": recorded_hash,
         },
     )
     machine = machine_record(model.device)
@@ -1074,6 +1276,8 @@ def run_one(spec: RunSpec, options: argparse.Namespace) -> Path:
     write_json_atomically(run_dir / "done.json", done)
     if not options.keep_checkpoints:
         shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)
+    # Safe while held: a process that opened the old file and locks it later finds done.json and does nothing.
+    (run_dir / LOCK_NAME).unlink(missing_ok=True)
     env.close()
     eval_env.close()
     print(f"Finished {run_dir}: {done['env_steps']} steps in {wall_s:.0f} s", flush=True)
@@ -1110,9 +1314,11 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_frequencies(parser: argparse.ArgumentParser, options: argparse.Namespace) -> None:
-    for name in ("eval_freq", "eval_episodes", "checkpoint_freq", "keep"):
-        if getattr(options, name) is not None and getattr(options, name) < 1:
+    for name in ("eval_freq", "eval_episodes", "checkpoint_freq", "keep", "jobs"):
+        if getattr(options, name, None) is not None and getattr(options, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(options, name)}.")
+    if options.threads < 0:
+        parser.error(f"--threads must be 0 (torch's default) or a number of threads, got {options.threads}.")
 
 
 def run_one_main(argv: Sequence[str]) -> None:
@@ -1152,7 +1358,13 @@ def run_one_main(argv: Sequence[str]) -> None:
         )
     except ValueError as error:
         parser.error(str(error))
-    run_one(spec, options)
+    try:
+        run_one(spec, options)
+    except RunLockedError as error:
+        print(f"{RUNNING_ELSEWHERE}: {error}", file=sys.stderr, flush=True)
+        raise SystemExit(RUNNING_ELSEWHERE_STATUS) from None
+    except RunMismatchError as error:
+        raise SystemExit(f"error: {error}") from None
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -1183,7 +1395,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--budgets", nargs="+", type=int, default=[100_000], help="env steps per run")
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time")
     parser.add_argument("--results-dir", type=Path, default=RESULTS, help="where <Task>.json and the figures go")
-    parser.add_argument("--aggregate-only", action="store_true", help="rebuild the JSON and figures from the logged runs")
+    parser.add_argument(
+        "--aggregate-only",
+        action="store_true",
+        help="rewrite <Task>.json (whole) and the figures from the run folders under --runs-dir only, the source of "
+        "truth (committed under benchmarks/results/safety_suite): runs logged elsewhere drop out",
+    )
     parser.add_argument("--list", action="store_true", help="print the grid's runs and their state, run nothing")
     _add_run_options(parser)
     options = parser.parse_args(arguments)

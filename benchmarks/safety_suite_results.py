@@ -14,7 +14,9 @@ from typing import Any
 
 import numpy as np
 from safety_suite import (
+    DEFAULT_OBS_TYPE,
     EVALUATION_COLUMNS,
+    PRESETS,
     REFERENCE_ALGORITHM,
     ROOT,
     SAFETY_MODES,
@@ -102,20 +104,38 @@ def summarize_run(run_dir: Path) -> dict[str, Any] | None:
     }
 
 
+def reference_preset(preset: str | None) -> str | None:
+    """
+    :param preset: the preset a run's grid was given (its record's ``preset``)
+    :return: the preset a ``ppo`` run of the same grid has: the same when :data:`PRESETS` has a ``ppo`` entry for
+        it, else None (the grid left ``ppo`` at its zoo config)
+    """
+    return preset if preset is not None and REFERENCE_ALGORITHM in PRESETS.get(preset, {}) else None
+
+
 def add_normalised_cost_regret(runs: list[dict[str, Any]]) -> None:
     """
     Set every run's ``normalised_cost_regret``: its Cost Regret divided by the mean Cost Regret of the
-    unconstrained ``ppo`` runs of the same budget (on the same obs type when there are such runs, else on any);
-    ``normalised_by`` names that reference (None where no ``ppo`` run of that budget exists or its regret is 0).
+    unconstrained ``ppo`` runs of the same configuration: the same budget, tag and preset (the run's preset when it
+    has a ``ppo`` entry, else no preset, as a grid with that preset runs ``ppo``), on the same obs type when there
+    are such runs, else on ``ppo``'s default obs type, else on any (by label). ``normalised_by`` names that
+    reference (None where no such ``ppo`` run exists or its regret is 0).
 
     :param runs: the records of one task
     """
     for run in runs:
         references = [
-            other for other in runs if other["algorithm"] == REFERENCE_ALGORITHM and other["budget"] == run["budget"]
+            other
+            for other in runs
+            if other["algorithm"] == REFERENCE_ALGORITHM
+            and other["budget"] == run["budget"]
+            and other["tag"] == run["tag"]
+            and other["preset"] == reference_preset(run["preset"])
         ]
-        same_obs = [other for other in references if other["obs_type"] == run["obs_type"]]
-        references = same_obs or references
+        for obs_type in (run["obs_type"], DEFAULT_OBS_TYPE[REFERENCE_ALGORITHM]):
+            if any(other["obs_type"] == obs_type for other in references):
+                references = [other for other in references if other["obs_type"] == obs_type]
+                break
         labels = sorted({other["label"] for other in references})
         regret = _mean([other["cost_regret"] for other in references if other["label"] == labels[0]]) if labels else 0.0
         if labels and regret > 0:
@@ -128,12 +148,18 @@ def add_normalised_cost_regret(runs: list[dict[str, Any]]) -> None:
 
 #: What the numbers of ``<Task>.json`` mean (written into the file).
 DEFINITIONS = {
-    "env_steps": "agent steps: steps of the ActionRepeat-wrapped env summed over the parallel envs (the zoo's n_timesteps)",
+    "env_steps": (
+        "agent steps: steps of the ActionRepeat-wrapped env summed over the parallel envs (the zoo's n_timesteps); "
+        "can exceed budget, as an on-policy run finishes its last rollout"
+    ),
     "simulator_steps": "env_steps x action_repeat",
     "reward_return": "mean summed reward over the final evaluation's episodes (deterministic actions)",
     "cost_return": "mean summed cost over the final evaluation's episodes (deterministic actions)",
     "cost_regret": "all cost accrued in training divided by env_steps (the package's safety/cost_regret)",
-    "normalised_cost_regret": "cost_regret divided by the mean cost_regret of the ppo runs of the same budget",
+    "normalised_cost_regret": (
+        "cost_regret divided by the mean cost_regret of the ppo runs of the same budget, tag and preset (no preset "
+        "where the preset has no ppo entry), on the same obs type when there are such runs (normalised_by names them)"
+    ),
     "wall_s": "seconds of training and evaluation, summed over the attempts up to the checkpoint each resumed from",
     "curves": "every periodic evaluation: its timestep (env steps) and mean reward and cost",
 }
@@ -228,7 +254,7 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
                 axis.fill_between(steps, low, high, color=colours[label], alpha=0.2)
             if name == "cost_return" and cost_limit is not None:
                 axis.axhline(cost_limit, color="black", linestyle="--", linewidth=1, label=f"cost limit {cost_limit:g}")
-            axis.set(title=f"{task}, {budget:,} env steps", xlabel="env steps (agent steps)", ylabel=title)
+            axis.set(title=f"{task}, budget {budget:,} env steps", xlabel="env steps (agent steps)", ylabel=title)
             axis.legend(fontsize=7)
         figure.tight_layout()
         figures[name] = f"{task}_{name}.png"
@@ -248,9 +274,12 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
             axis.bar(position, mean, color=colours[label], yerr=[[mean - min(values)], [max(values) - mean]], capsize=4)
         axis.axhline(1.0, color="black", linestyle="--", linewidth=1)
         axis.set_xticks(range(len(bars)), [label for label, _ in bars], rotation=30, ha="right", fontsize=7)
-        axis.set(title=f"{task}, {budget:,} env steps", ylabel="Normalised Cost Regret (ppo = 1)")
+        axis.set(title=f"{task}, budget {budget:,} env steps", ylabel="Normalised Cost Regret (ppo = 1)")
         if not bars:
-            axis.text(0.5, 0.5, "no ppo run of this budget with a Cost Regret above 0", ha="center", transform=axis.transAxes)
+            axis.text(
+                0.5, 0.5, "no ppo run of this budget, preset and tag with a Cost Regret above 0", ha="center",
+                transform=axis.transAxes,
+            )
     figure.tight_layout()
     figures["normalised_cost_regret"] = f"{task}_normalised_cost_regret.png"
     figure.savefig(results_dir / figures["normalised_cost_regret"], dpi=120)

@@ -1,6 +1,7 @@
 """
 The safety suite (``benchmarks/safety_suite.py``): a tiny grid end to end and its JSON schema, the aggregation
-arithmetic on hand-made logs, resuming killed runs, and errors on bad command lines.
+arithmetic on hand-made logs, resuming killed runs (and refusing to resume under other settings), runs locked by
+another process, and errors on bad command lines.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import readme_results  # noqa: E402
 import safety_suite  # noqa: E402
+import safety_suite_results  # noqa: E402
 
 #: 64-step episodes (32 agent steps at action repeat 2), so that checkpoints every 128 steps fall on episode
 #: boundaries; the tiny preset's sizes; 2 evaluation episodes.
@@ -119,8 +121,10 @@ def test_tiny_grid_writes_the_results_json(tiny_grid: tuple[Path, Path, subproce
         assert run["final_evaluation"]["episode_simulator_steps"] == [64, 64]
         assert run["machine"]["cpu"] and run["machine"]["torch_threads"] == 1
         assert run["wall_s"] > 0
-        # Finished runs give their checkpoints (replay buffers) back.
+        # Finished runs give their checkpoints (replay buffers) back, and their lock file.
         assert not (ROOT / run["run_dir"] / "checkpoints").exists()
+        assert not (ROOT / run["run_dir"] / safety_suite.LOCK_NAME).exists()
+        assert len(json.loads((ROOT / run["run_dir"] / "run.json").read_text())["settings_hash"]) == 16
     assert runs["ppo_lagrangian"]["safety_mode"] is None and runs["ppo_lagrangian"]["obs_type"] == "state"
     assert runs["ppo_lagrangian"]["hyperparameters"]["policy"] == "MlpPolicy"
     assert runs["latent_barrier"]["safety_mode"] == "barrier" and runs["latent_barrier"]["obs_type"] == "pixels"
@@ -184,6 +188,23 @@ def test_a_killed_run_resumes_to_the_uninterrupted_run(
     # The episode that ended at step 160 was logged before the kill; the resumed run will redo it.
     assert [int(row["timestep"]) for row in read_rows(run_dir / "training_episodes.csv")][-1] == 160
 
+    # Resuming under other settings than the first attempt's (as after an edit of the zoo config) is refused,
+    # before anything of the run is touched.
+    described = json.loads((run_dir / "run.json").read_text())
+    hyperparameters = {**described["hyperparameters"], "gradient_steps": 5}
+    (run_dir / "run.json").write_text(json.dumps({**described, "hyperparameters": hyperparameters, "settings_hash": "0" * 16}))
+    with pytest.raises(SystemExit) as refused:
+        safety_suite.main(
+            ["run-one", "--task", "PointGoal1", "--algorithm", "latent_barrier:barrier", "--seed", "0",
+             "--budget", str(BUDGET), "--runs-dir", str(tmp_path), *TINY]
+        )  # fmt: skip
+    message = str(refused.value.code)
+    assert f"{run_dir} was started with other hyperparameters" in message and "(differing: gradient_steps;" in message
+    assert "its own --tag" in message and f"delete {run_dir} to start this run again" in message
+    assert safety_suite.run_status(run_dir) == "resumable at 128 steps"
+    assert [int(row["timestep"]) for row in read_rows(run_dir / "training_episodes.csv")][-1] == 160
+    (run_dir / "run.json").write_text(json.dumps(described))
+
     resumed = run_one(tmp_path, "latent_barrier:barrier")
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     attempts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines()]
@@ -224,10 +245,19 @@ def write_run(
     obs_type: str = "state",
     env_steps: int = 1000,
     finished: bool = True,
+    preset: str | None = None,
+    tag: str | None = None,
 ) -> Path:
     """A run folder as ``run-one`` leaves it, with the given evaluations (step, episode rewards, episode costs)."""
     spec = safety_suite.RunSpec(
-        task="PointGoal1", algorithm=algorithm, safety_mode=safety_mode, obs_type=obs_type, seed=seed, budget=1000
+        task="PointGoal1",
+        algorithm=algorithm,
+        safety_mode=safety_mode,
+        obs_type=obs_type,
+        seed=seed,
+        budget=1000,
+        preset=preset,
+        tag=tag,
     )
     run_dir = spec.run_dir(runs_dir)
     run_dir.mkdir(parents=True)
@@ -342,13 +372,90 @@ def test_aggregation_arithmetic_on_hand_made_logs(tmp_path: Path) -> None:
     assert "#### PointGoal1" in lines
     ppo_row = next(line for line in lines if line.startswith("| ppo | "))
     assert ppo_row == (
-        f"| ppo | - | state | zoo | 1,000 | 2 | 10.0 ± {statistics.stdev([12.0, 8.0]):.1f} | "
+        f"| ppo | - | state | zoo | 1,000 | 1,000 | 2 | 10.0 ± {statistics.stdev([12.0, 8.0]):.1f} | "
         f"45.0 ± {statistics.stdev([50.0, 40.0]):.1f} | 0.0800 ± {statistics.stdev(ppo_regrets):.4f} | "
         f"1.00 ± {statistics.stdev([0.1 / 0.08, 0.06 / 0.08]):.2f} |"
     )
     barrier_row = next(line for line in lines if line.startswith("| latent_barrier | "))
-    assert barrier_row == f"| latent_barrier | barrier | pixels | zoo | 1,000 | 1 | 6.0 | 1.0 | 0.0080 | {0.008 / 0.08:.2f} |"
+    assert barrier_row == (
+        f"| latent_barrier | barrier | pixels | zoo | 1,000 | 1,000 | 1 | 6.0 | 1.0 | 0.0080 | {0.008 / 0.08:.2f} |"
+    )
     assert "1 more runs of this task are unfinished and not in the table." in lines
+
+
+def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_and_tag(tmp_path: Path) -> None:
+    evaluations = [(1000, [1.0, 1.0], [0.0, 0.0])]
+    # ppo runs of three configurations (labels sorted: ppo@state, ppo@state-long, ppo@state-tiny); Cost Regret
+    # 0.1 (two seeds, the second one past its budget), 0.02 and 0.05.
+    write_run(tmp_path, "ppo", 0, evaluations, total_cost=100.0)
+    write_run(tmp_path, "ppo", 1, evaluations, total_cost=102.4, env_steps=1024)
+    write_run(tmp_path, "ppo", 0, evaluations, total_cost=20.0, tag="long")
+    write_run(tmp_path, "ppo", 0, evaluations, total_cost=50.0, preset="tiny")
+    for preset, tag in ((None, None), (None, "long"), ("tiny", None), (None, "other")):
+        write_run(tmp_path, "ppo_lagrangian", 0, evaluations, total_cost=10.0, preset=preset, tag=tag)
+    for preset in ("small", "tiny"):  # small has no ppo entry: a grid with it runs ppo at its zoo config
+        write_run(tmp_path, "latent_barrier", 0, evaluations, 10.0, safety_mode="barrier", obs_type="pixels", preset=preset)
+
+    result = safety_suite_results.aggregate_task("PointGoal1", tmp_path)
+    runs = {(run["label"], run["seed"]): run for run in result["runs"]}
+    expected = {
+        "ppo@state": ("ppo@state", 0.1),
+        "ppo@state-long": ("ppo@state-long", 0.02),
+        "ppo@state-tiny": ("ppo@state-tiny", 0.05),
+        "ppo_lagrangian@state": ("ppo@state", 0.1),
+        "ppo_lagrangian@state-long": ("ppo@state-long", 0.02),
+        "ppo_lagrangian@state-tiny": ("ppo@state-tiny", 0.05),
+        "latent_barrier-barrier@pixels-small": ("ppo@state", 0.1),
+        "latent_barrier-barrier@pixels-tiny": ("ppo@state-tiny", 0.05),
+    }
+    for label, (reference, regret) in expected.items():
+        run = runs[(label, 0)]
+        assert run["normalised_by"] == {"label": reference, "budget": 1000, "cost_regret": pytest.approx(regret)}, label
+        assert run["normalised_cost_regret"] == pytest.approx(run["cost_regret"] / regret), label
+    # A tag without a ppo run of its own has nothing to be normalised by.
+    assert runs[("ppo_lagrangian@state-other", 0)]["normalised_by"] is None
+    assert runs[("ppo_lagrangian@state-other", 0)]["normalised_cost_regret"] is None
+
+    # The README's table shows the env steps the runs took (a range where the seeds differ) beside the budget.
+    rows = readme_results._safety_suite_rows(result["runs"])
+    assert next(row for row in rows if row.startswith("| ppo | - | state | zoo |")).startswith(
+        "| ppo | - | state | zoo | 1,000 | 1,000 to 1,024 | 2 | "
+    )
+    assert next(row for row in rows if row.startswith("| ppo_lagrangian | - | state | tiny |")).startswith(
+        "| ppo_lagrangian | - | state | tiny | 1,000 | 1,000 | 1 | "
+    )
+
+
+def test_a_locked_run_is_left_to_the_process_holding_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = safety_suite.RunSpec(
+        task="PointGoal1", algorithm="ppo", safety_mode=None, obs_type="state", seed=0, budget=BUDGET, preset="tiny"
+    )
+    run_dir = spec.run_dir(tmp_path)
+    run_dir.mkdir(parents=True)
+    lock = safety_suite.lock_run(run_dir)  # as another process's run-one holds it
+    try:
+        assert safety_suite.run_status(run_dir) == "running elsewhere"
+        with pytest.raises(safety_suite.RunLockedError, match="is being run by another process"):
+            safety_suite.lock_run(run_dir)
+        with pytest.raises(SystemExit) as raised:
+            safety_suite.main(
+                ["run-one", "--task", "PointGoal1", "--algorithm", "ppo", "--seed", "0", "--budget", str(BUDGET),
+                 "--runs-dir", str(tmp_path), *TINY]
+            )  # fmt: skip
+        assert raised.value.code == safety_suite.RUNNING_ELSEWHERE_STATUS
+        assert f"running elsewhere: {run_dir} is being run by another process" in capsys.readouterr().err
+        # A grid skips it, without starting a process for it, and does not count it as failed.
+        safety_suite.main(
+            ["--tasks", "PointGoal1", "--algorithms", "ppo", "--seeds", "0", "--budgets", str(BUDGET),
+             "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "results"), *TINY]
+        )  # fmt: skip
+        output = capsys.readouterr().out
+        assert f"[PointGoal1 ppo@state-tiny seed 0 {BUDGET} steps] running elsewhere" in output
+        assert "1 run(s) skipped, running elsewhere: PointGoal1 ppo@state-tiny seed 0" in output
+        assert not (run_dir / "stdout.log").exists() and not (run_dir / "run.json").exists()
+    finally:
+        os.close(lock)
+    assert safety_suite.run_status(run_dir) == "new"
 
 
 def test_csv_log_truncation_drops_redone_steps_and_torn_lines(tmp_path: Path) -> None:
@@ -404,6 +511,13 @@ def test_prune_keeps_the_newest_checkpoints(tmp_path: Path) -> None:
         (["--hyperparams", "batch_size"], "write key=value"),
         (["--env-kwargs", "obs_type='state'"], "ppo_lagrangian@pixels"),
         (["--budgets", "0"], "must be positive"),
+        (["--budgets", "100", "200", "100"], "Budget 100 is given twice: list each budget once."),
+        (["--seeds", "-1"], "Seed -1 is out of range: seeds must be in [0, 2**32)"),
+        (["--seeds", str(2**32)], f"Seed {2**32} is out of range"),
+        (["--seeds", "0", "1", "0"], "Seed 0 is given twice: list each seed once."),
+        (["--tasks", "PointGoal1", "SafetyBullet/PointGoal1-v0"], "Task PointGoal1 is given twice (as a name or an env id)"),
+        (["--jobs", "0"], "--jobs must be at least 1, got 0."),
+        (["--threads", "-1"], "--threads must be 0 (torch's default) or a number of threads, got -1."),
     ],
 )
 def test_bad_command_lines_name_the_fix(arguments: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
