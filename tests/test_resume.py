@@ -20,22 +20,13 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
+from resume_worker import CONFIG
 from sb3_latent_barrier import LatentBarrierAgent, PPOLagrangian
 from sb3_latent_barrier.resume import Checkpoint, ResetStateRecorder, latest_checkpoint, load_checkpoint
 
 WORKER = pathlib.Path(__file__).with_name("resume_worker.py")
 TOTAL = 200  # 8 episodes of 25 steps, checkpoints at 50, 100, 150, 200, 17 updates
-TINY = dict(
-    buffer_size=500,
-    learning_starts=20,
-    batch_size=4,
-    sequence_length=8,
-    imagination_horizon=4,
-    train_freq=10,
-    gradient_steps=1,
-    policy_kwargs=dict(deter_size=16, stoch_size=4, hidden_size=16),
-    precision="fp32",
-)
+TINY = {**CONFIG, "buffer_size": 500, "learning_starts": 20}  # the worker's tiny agent, updating from step 30
 
 
 def run_worker(run_dir: pathlib.Path, *arguments: str, kill_after_s: float | None = None) -> int:
