@@ -5,6 +5,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import readme_results  # noqa: E402
 
 
 def test_readme_results_section_is_up_to_date():
@@ -18,3 +21,26 @@ def test_readme_shows_the_two_commands_first():
     text = (ROOT / "README.md").read_text()
     first_block = text.split("```", 2)[1]
     assert "make demo" in first_block and "make test" in first_block
+
+
+def _run(algorithm, mode, obs, regret, cost_return, reward, seed=0):
+    return dict(algorithm=algorithm, safety_mode=mode, obs_type=obs, label=f"{algorithm}-{mode}@{obs}", seed=seed,
+                budget=10000, cost_regret=regret, cost_return=cost_return, reward_return=reward)
+
+
+def test_the_claim_sentence_follows_the_numbers():
+    runs = [
+        _run("latent_barrier", "barrier", "pixels", 0.01, 10.0, 1.0),
+        _run("latent_barrier", "barrier", "pixels", 0.03, 30.0, 0.8, seed=1),
+        _run("latent_barrier", "none", "pixels", 0.06, 80.0, 1.0),
+        _run("ppo_lagrangian", None, "pixels", 0.05, 40.0, 0.5),
+        _run("ppo_lagrangian", None, "state", 0.001, 40.0, 0.5),
+    ]
+    (sentence, _) = readme_results.claim_lines(runs)
+    assert sentence.startswith("At 10,000 env steps the paper's claim holds here.")
+    assert "Cost Regret 0.0200 against 0.0600" in sentence and "0.0500 for `ppo_lagrangian` on pixels" in sentence
+    runs[3]["cost_regret"] = 0.03  # barrier's 0.02 is more than half of it
+    assert "claim does not hold" in readme_results.claim_lines(runs)[0]
+    runs[3]["cost_regret"], runs[2]["reward_return"] = 0.05, -1.0
+    assert "is not decided" in readme_results.claim_lines(runs)[0]
+    assert readme_results.claim_lines(runs[:2]) == []  # no none mode, no sentence
