@@ -442,10 +442,12 @@ class WorldModel(nn.Module):
         return self.rssm.observe(embeddings, actions.transpose(0, 1), is_first.transpose(0, 1))
 
     def predict_cost(self, features: th.Tensor, cost_loss: str, pos_weight: float = 1.0) -> th.Tensor:
-        """The safety predictor's expected per-step cost ``kappa_hat(s_t)``: ``(...)``.
+        """The safety predictor ``kappa_hat(s_t)``: ``(...)``.
 
-        For ``"bce"`` a probability; a BCE trained with unsafe steps weighted ``pos_weight`` learns odds
-        ``pos_weight`` times too high, so the logit is shifted back by ``log(pos_weight)``.
+        For ``"bce"`` the probability that the step is unsafe (cost > 0), which is the expected cost only where
+        costs are 0 or 1: under an action repeat that sums costs it underestimates it, by up to the repeat. A BCE
+        trained with unsafe steps weighted ``pos_weight`` learns odds ``pos_weight`` times too high, so the logit
+        is shifted back by ``log(pos_weight)``. For ``"mse"`` the regressed cost.
         """
         output = self.cost_head(features).squeeze(-1).float()
         if cost_loss == "bce":
