@@ -126,7 +126,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param kl_balance: DreamerV2's KL balancing weight (e.g. 0.8) or ``None`` for the plain KL (the paper)
     :param cost_loss: ``"bce"`` (class-weighted, unsafe steps are rare) or ``"mse"`` (the paper)
     :param cost_pos_weight: BCE weight of unsafe steps (Safe-SLAC / LAMBDA / SafeDreamer weight them x10-x100;
-        50 gave ROC AUC 0.98-0.99 on held-out PointGoal1 episodes in ``benchmarks/learn_smoke.py``, 3 seeds)
+        with 50, ``benchmarks/learn_smoke.py`` measured ROC AUC 0.98, 0.99 and 0.89 on held-out PointGoal1 episodes, 3 seeds)
     :param cost_scale: weight of the cost term in the world-model loss
     :param max_grad_norm: gradient clip for every optimizer (the paper's code: 100)
     :param skip_nonfinite_updates: skip (and count under ``train/skipped_updates``) an update whose loss or gradient
