@@ -10,6 +10,7 @@ import random
 import signal
 import subprocess
 import sys
+import time
 import zipfile
 
 import gymnasium as gym
@@ -29,14 +30,17 @@ TOTAL = 200  # 8 episodes of 25 steps, checkpoints at 50, 100, 150, 200, 17 upda
 TINY = {**CONFIG, "buffer_size": 500, "learning_starts": 20}  # the worker's tiny agent, updating from step 30
 
 
-def run_worker(run_dir: pathlib.Path, *arguments: str, kill_after_s: float | None = None) -> int:
+def run_worker(run_dir: pathlib.Path, *arguments: str, kill_after_first_checkpoint_s: float | None = None) -> int:
+    """Run the worker to its end, or SIGKILL it the given seconds after its first checkpoint appears."""
     command = [sys.executable, str(WORKER), str(run_dir), "--total", str(TOTAL), *arguments]
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}
     process = subprocess.Popen(command, env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    if kill_after_s is not None:
-        try:
-            process.wait(timeout=kill_after_s)
-        except subprocess.TimeoutExpired:
+    if kill_after_first_checkpoint_s is not None:
+        first = run_dir / "checkpoints" / "rl_model_50_steps.zip"
+        while process.poll() is None and not first.exists():
+            time.sleep(0.02)
+        time.sleep(kill_after_first_checkpoint_s)
+        if process.poll() is None:
             process.send_signal(signal.SIGKILL)
     _, stderr = process.communicate(timeout=300)
     if process.returncode not in (0, -signal.SIGKILL):
@@ -98,8 +102,8 @@ def test_killed_run_resumes_step_for_step(tmp_path, reference, kind):
 
 
 def test_killed_at_a_random_moment(tmp_path, reference):
-    delay = random.Random(0).uniform(4.0, 9.0)  # process start-up takes about 4 s of it
-    first = run_worker(tmp_path, kill_after_s=delay)
+    delay = random.Random(0).uniform(0.0, 0.5)  # after the first checkpoint, with 150 steps still to go
+    first = run_worker(tmp_path, kill_after_first_checkpoint_s=delay)
     if first == 0:
         pytest.skip("the run finished before it was killed")
     assert run_worker(tmp_path) == 0
