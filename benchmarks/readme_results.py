@@ -31,6 +31,7 @@ def learn_smoke_rows() -> list[str]:
         agreement = result["barrier_sign_agreement"]
         rows.append(
             f"| {result['env_steps']:,} | {result['updates']} | {result['seed']} | {result.get('cost_pos_weight', 10.0):g} | "
+            f"{result.get('barrier_decrease_coef', 1.0):g} | "
             f"{result['safety_predictor_auc']:.3f} | "
             f"{agreement['overall']:.3f} | {agreement['balanced']:.3f} | "
             f"{result['barrier_sign_agreement_with_predicted_labels']['overall']:.3f} | "
@@ -227,9 +228,10 @@ def render() -> str:
             "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`); "
             "scored on 4 held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | safety-predictor ROC AUC | barrier sign agreement | balanced | "
+            "| env steps | updates | seed | cost pos weight | decrease coef | safety-predictor ROC AUC | "
+            "barrier sign agreement | balanced | "
             "agreement with predicted labels | unsafe steps | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
