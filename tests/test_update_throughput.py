@@ -101,3 +101,16 @@ def test_decoder_first_layer_as_matmul_is_the_transposed_convolution():
     (plain_grad,) = th.autograd.grad(plain.square().sum(), features)
     th.testing.assert_close(fast, plain)
     th.testing.assert_close(fast_grad, plain_grad)
+
+
+def test_decoder_speed_benchmark_writes_its_json(tmp_path):
+    """benchmarks/decoder_speed.py end to end on the layer alone (schema and arithmetic, not speed)."""
+    out = tmp_path / "decoder_speed.json"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "decoder_speed.py"
+    arguments = ["--skip-update", "--frames", "4", "--repeats", "2", "--json", str(out)]
+    subprocess.run([sys.executable, str(script), *arguments], check=True, capture_output=True)
+    results = json.loads(out.read_text())
+    assert set(results["layer"]) == {"transposed_conv", "matmul"} and all(len(v) == 2 for v in results["layer"].values())
+    medians = {name: sorted(values)[0] / 2 + sorted(values)[1] / 2 for name, values in results["layer"].items()}
+    assert math.isclose(results["layer_speedup"], medians["transposed_conv"] / medians["matmul"])
+    assert "update" not in results
