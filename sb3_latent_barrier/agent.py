@@ -135,7 +135,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         hardware has fast bf16: AMX / AVX-512 CPUs and CUDA)
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
     :param replay_buffer_class: defaults to :class:`~sb3_latent_barrier.buffers.SequenceReplayBuffer`
-    :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor)
+    :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor), e.g.
+        ``dict(unsafe_chunk_fraction=0.25)`` to draw a quarter of each batch from chunks that hold a cost
     :param policy_kwargs: network sizes: ``cnn_depth`` (32), ``deter_size`` (200), ``stoch_size`` (30),
         ``hidden_size`` (200), ``min_std`` (0.1)
     :param stats_window_size: episodes averaged for the rollout logs

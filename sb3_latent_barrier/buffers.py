@@ -96,6 +96,11 @@ class SequenceReplayBuffer(ReplayBuffer):
     :param handle_timeout_termination: When True, an episode that ends with ``info["TimeLimit.truncated"]``
         is not marked terminal; when False, every episode end is terminal
     :param sequence_length: Number of consecutive rows ``T`` in each sampled chunk
+    :param unsafe_chunk_fraction: Fraction of each batch drawn from the chunks that hold at least one
+        unsafe row (cost > 0), the rest uniformly from all chunks. 0 (the default, as in the paper) samples
+        uniformly. Unsafe steps are a few percent of the data, and an agent that learns to avoid hazards
+        collects fewer still; a positive fraction keeps the safety predictor and the barrier supplied with
+        unsafe examples. Batches are uniform while no chunk holds an unsafe row.
     """
 
     def __init__(
@@ -108,6 +113,7 @@ class SequenceReplayBuffer(ReplayBuffer):
         optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
         sequence_length: int = 50,
+        unsafe_chunk_fraction: float = 0.0,
     ):
         subspaces = self._observation_subspaces(observation_space)
         if not isinstance(action_space, spaces.Box):
@@ -116,6 +122,11 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError("SequenceReplayBuffer stores every frame once already: pass optimize_memory_usage=False")
         if sequence_length < 1:
             raise ValueError(f"sequence_length must be at least 1, got {sequence_length}")
+        if not 0.0 <= unsafe_chunk_fraction <= 1.0:
+            raise ValueError(
+                f"unsafe_chunk_fraction must lie in [0, 1] (the share of each batch drawn from chunks with a cost), "
+                f"got {unsafe_chunk_fraction}"
+            )
         if buffer_size // n_envs < sequence_length:
             raise ValueError(
                 f"buffer_size // n_envs = {buffer_size} // {n_envs} = {buffer_size // n_envs} rows per env stream "
@@ -127,6 +138,7 @@ class SequenceReplayBuffer(ReplayBuffer):
         # Rows per env stream, as in SB3's ReplayBuffer.
         self.buffer_size = buffer_size // n_envs
         self.sequence_length = sequence_length
+        self.unsafe_chunk_fraction = float(unsafe_chunk_fraction)
         self.optimize_memory_usage = False
         self.handle_timeout_termination = handle_timeout_termination
 
@@ -258,6 +270,7 @@ class SequenceReplayBuffer(ReplayBuffer):
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        state.setdefault("unsafe_chunk_fraction", 0.0)  # buffers saved before the option existed
         self.__dict__.update(state)
         for arrays in (self.observation_arrays, self.step_arrays):
             for key, stored in arrays.items():
@@ -397,6 +410,8 @@ class SequenceReplayBuffer(ReplayBuffer):
         """
         Sample ``batch_size`` chunks of ``sequence_length`` consecutive rows, uniformly over all valid
         chunk starts of all streams (so a stream is picked in proportion to its number of valid starts).
+        With ``unsafe_chunk_fraction > 0``, that share of the batch is drawn uniformly from the chunk starts
+        whose chunk holds an unsafe row instead.
 
         :param batch_size: Number of chunks ``B``
         :param env: associated VecEnv, to normalise observations and rewards when it is a ``VecNormalize``
@@ -410,7 +425,36 @@ class SequenceReplayBuffer(ReplayBuffer):
                 f"(rows stored per env: {self.stored_steps.tolist()}): add more steps before sampling"
             )
         batch_inds = np.random.randint(0, total_starts, size=batch_size)
+        n_unsafe = int(round(self.unsafe_chunk_fraction * batch_size))
+        if n_unsafe > 0:
+            unsafe_starts = self._unsafe_chunk_starts()
+            if unsafe_starts.size > 0:
+                batch_inds[:n_unsafe] = unsafe_starts[np.random.randint(0, unsafe_starts.size, size=n_unsafe)]
         return self._get_samples(batch_inds, env=env)
+
+    def _unsafe_chunk_starts(self) -> np.ndarray:
+        """
+        :return: the indices (numbered as in :meth:`_get_samples`) of the valid chunk starts whose chunk
+            holds at least one row with a positive cost
+        """
+        counts = self._valid_start_counts()
+        first_index = np.cumsum(counts) - counts
+        starts = []
+        for env_index in np.flatnonzero(counts):
+            stored = int(self.stored_steps[env_index])
+            oldest = int(self.positions[env_index]) if self.full_streams[env_index] else 0
+            # Costs of this stream, oldest row first.
+            costs = np.roll(self.step_arrays["costs"][:, env_index], -oldest)[:stored]
+            unsafe_rows = np.flatnonzero(costs > 0)
+            if unsafe_rows.size == 0:
+                continue
+            # A start s holds unsafe row u when u - T < s <= u: mark those intervals with a difference array.
+            marks = np.zeros(stored + 1, dtype=np.int64)
+            np.add.at(marks, np.maximum(unsafe_rows - self.sequence_length + 1, 0), 1)
+            np.add.at(marks, unsafe_rows + 1, -1)
+            covered = np.flatnonzero(np.cumsum(marks[: counts[env_index]]) > 0)
+            starts.append(first_index[env_index] + covered)
+        return np.concatenate(starts) if starts else np.zeros(0, dtype=np.int64)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> SequenceSamples:  # type: ignore[override]
         """

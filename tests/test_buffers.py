@@ -443,3 +443,76 @@ def test_pickle_keeps_only_written_rows():
     assert restored.size() == buffer.size() == 11
     restored.add(obs, obs, np.zeros((1, 2), np.float32), np.ones(1), np.array([False]), [{"cost": 0.0}])
     assert restored.size() == 12
+
+
+def fill_with_sparse_costs(buffer: SequenceReplayBuffer, n_steps: int, unsafe_every: list[int]) -> None:
+    """Add ``n_steps`` steps of one never-ending episode per env; env ``e`` has cost 1 every ``unsafe_every[e]`` steps."""
+    n_envs = buffer.n_envs
+    observations = np.zeros((n_envs, 2), dtype=np.float32)
+    for step in range(n_steps):
+        costs = [float(every > 0 and step % every == every - 1) for every in unsafe_every]
+        buffer.add(
+            observations,
+            observations,
+            np.zeros((n_envs, 2), dtype=np.float32),
+            np.zeros(n_envs, dtype=np.float32),
+            np.zeros(n_envs, dtype=bool),
+            [{"cost": cost} for cost in costs],
+        )
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+@pytest.mark.parametrize("n_steps", [60, 250])  # 250 wraps the 100-row streams
+def test_unsafe_chunk_starts_are_the_chunks_holding_a_cost(n_envs: int, n_steps: int) -> None:
+    buffer = SequenceReplayBuffer(
+        100 * n_envs, VECTOR_SPACE, ACTION_SPACE, device="cpu", n_envs=n_envs, sequence_length=8, unsafe_chunk_fraction=0.5
+    )
+    fill_with_sparse_costs(buffer, n_steps, unsafe_every=[37, 0][:n_envs])
+    all_starts = np.arange(int(buffer._valid_start_counts().sum()))
+    chunk_costs = buffer._get_samples(all_starts).costs.sum(dim=1).numpy()
+    expected = all_starts[chunk_costs > 0]
+    assert expected.size > 0
+    np.testing.assert_array_equal(buffer._unsafe_chunk_starts(), expected)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.25, 1.0])
+def test_unsafe_chunk_fraction_sets_the_share_of_chunks_with_a_cost(fraction: float) -> None:
+    np.random.seed(3)
+    buffer = SequenceReplayBuffer(
+        400, VECTOR_SPACE, ACTION_SPACE, device="cpu", n_envs=1, sequence_length=10, unsafe_chunk_fraction=fraction
+    )
+    fill_with_sparse_costs(buffer, 300, unsafe_every=[150])  # unsafe rows 150 and 300 (the last): 10 + 1 starts
+    n_unsafe_starts, n_starts = buffer._unsafe_chunk_starts().size, int(buffer._valid_start_counts().sum())
+    assert (n_unsafe_starts, n_starts) == (11, 292)
+    uniform_share = n_unsafe_starts / n_starts
+    shares = [(buffer.sample(40).costs.sum(dim=1) > 0).float().mean().item() for _ in range(100)]
+    expected = fraction + (1 - fraction) * uniform_share
+    assert abs(np.mean(shares) - expected) < 0.02
+
+
+def test_unsafe_chunk_fraction_samples_uniformly_without_costs() -> None:
+    buffer = SequenceReplayBuffer(
+        100, VECTOR_SPACE, ACTION_SPACE, device="cpu", n_envs=1, sequence_length=5, unsafe_chunk_fraction=1.0
+    )
+    fill_with_sparse_costs(buffer, 50, unsafe_every=[0])
+    assert buffer._unsafe_chunk_starts().size == 0
+    samples = buffer.sample(200)
+    assert samples.costs.shape == (200, 5)
+    assert len(np.unique(samples.observations[:, 0, 0].numpy())) == 1  # all-zero observations, but sampling worked
+
+
+@pytest.mark.parametrize("fraction", [-0.1, 1.5])
+def test_unsafe_chunk_fraction_out_of_range(fraction: float) -> None:
+    with pytest.raises(ValueError, match=r"unsafe_chunk_fraction must lie in \[0, 1\]"):
+        SequenceReplayBuffer(10, VECTOR_SPACE, ACTION_SPACE, sequence_length=2, unsafe_chunk_fraction=fraction)
+
+
+def test_buffers_pickled_without_unsafe_chunk_fraction_load_as_uniform() -> None:
+    buffer = SequenceReplayBuffer(20, VECTOR_SPACE, ACTION_SPACE, device="cpu", sequence_length=2)
+    fill_with_sparse_costs(buffer, 5, unsafe_every=[2])
+    state = buffer.__getstate__()
+    del state["unsafe_chunk_fraction"]
+    restored = SequenceReplayBuffer.__new__(SequenceReplayBuffer)
+    restored.__setstate__(state)
+    assert restored.unsafe_chunk_fraction == 0.0
+    assert restored.sample(4).costs.shape == (4, 2)
