@@ -425,7 +425,7 @@ class SequenceReplayBuffer(ReplayBuffer):
                 f"(rows stored per env: {self.stored_steps.tolist()}): add more steps before sampling"
             )
         batch_inds = np.random.randint(0, total_starts, size=batch_size)
-        n_unsafe = int(round(self.unsafe_chunk_fraction * batch_size))
+        n_unsafe = round(self.unsafe_chunk_fraction * batch_size)
         if n_unsafe > 0:
             unsafe_starts = self._unsafe_chunk_starts()
             if unsafe_starts.size > 0:
