@@ -116,7 +116,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param cost_limit: per-episode cost limit ``d`` of the Lagrangian mode (Safety Gym: 25)
     :param episode_length: agent steps per episode, to turn ``cost_limit`` into a per-step budget (1000; 500 with
         ``ActionRepeat(env, 2)`` on the 1000-step tasks)
-    :param lagrangian_learning_rate: step size of the multiplier's projected gradient ascent
+    :param lagrangian_learning_rate: step size of the multiplier's projected gradient ascent on
+        ``J_c - d'``: ``J_c`` the imagined per-step cost rate over ``1 - gamma`` (unsafe probability times the
+        batch's mean cost of an unsafe step), ``d'`` the budget ``cost_limit / episode_length / (1 - gamma)``
     :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
     :param actor_learning_rate: actor + barrier learning rate (the paper's code: 8e-5)
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
@@ -580,10 +582,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             returns = lambda_return(
                 world_model.predict_reward(features[1:]), policy.critic_target(features), discounts, self.gae_lambda
             )
-            cost_returns = None
+            cost_returns = imagined_cost_rate = None
             if lagrangian:
-                imagined_costs = self.predict_cost(features[1:])
+                imagined_costs = self.predict_cost(features[1:]) * self._unsafe_step_cost(costs)
                 cost_returns = lambda_return(imagined_costs, policy.cost_critic_target(features), discounts, self.gae_lambda)
+                imagined_cost_rate = (weights * imagined_costs).sum() / weights.sum()
             policy_loss, metrics = actor_loss(
                 returns,
                 weights,
@@ -622,17 +625,34 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         critic_parameters = [*policy.critic.parameters(), *policy.cost_critic.parameters()]
         self._optimize(policy.critic_optimizer, value_loss, critic_parameters, metrics)
 
-        if cost_returns is not None:
+        if imagined_cost_rate is not None:
+            # The constraint is read off the imagined per-step cost rate, as the discounted value a policy with
+            # that rate has (rate / (1 - gamma), on the budget's scale): the cost critic's bootstrapped value
+            # lags far behind it for the first thousands of updates and kept the multiplier at 0.
+            cost_value = float(imagined_cost_rate.detach()) / (1.0 - self.gamma)
             multiplier = lagrange_update(
                 float(policy.lagrange_multiplier),
-                cost_value=float(cost_returns[0].detach().mean()),
+                cost_value=cost_value,
                 budget=self._cost_budget,
                 learning_rate=self.lagrangian_learning_rate,
             )
             policy.lagrange_multiplier.fill_(multiplier)
             metrics["lagrange_multiplier"] = policy.lagrange_multiplier.detach().clone()
+            metrics["imagined_cost_rate"] = imagined_cost_rate.detach()
         metrics["imagined_reward"] = returns[0].mean().detach()
         return metrics
+
+    def _unsafe_step_cost(self, costs: th.Tensor) -> float:
+        """Mean real cost of the unsafe steps in a batch (1 where it holds none), for the BCE predictor.
+
+        The BCE predictor gives the probability that a step is unsafe; under an action repeat that sums costs an
+        unsafe step costs up to the repeat, so the expected cost is that probability times this mean. The MSE
+        predictor regresses the cost itself: 1.
+        """
+        if self.cost_loss != "bce":
+            return 1.0
+        unsafe_costs = costs[costs > 0]
+        return float(unsafe_costs.mean()) if unsafe_costs.numel() > 0 else 1.0
 
     def predict_cost(self, features: th.Tensor) -> th.Tensor:
         """The safety predictor on latent features ``(..., F)``: the expected per-step cost (calibrated for the BCE

@@ -13,6 +13,8 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_latent_barrier.world_model import RSSMState, features_of
+
 if TYPE_CHECKING:
     from sb3_latent_barrier.agent import LatentBarrierAgent
 
@@ -22,6 +24,7 @@ class LatentEpisodes(NamedTuple):
 
     observations: np.ndarray  # (N, C, H, W) uint8 frames as the model saw them (channel-first), or (N, D)
     features: np.ndarray  # (N, F) posterior latent features [h, z]
+    actions: np.ndarray  # (N, A) the action taken after the observation, in the policy's [-1, 1] scale
     costs: np.ndarray  # (N,) real per-step cost received on arriving at the observation
     rewards: np.ndarray  # (N,)
     predicted_costs: np.ndarray  # (N,) the safety predictor on the latent
@@ -39,7 +42,9 @@ def collect_latent_episodes(
     if env.num_envs != 1:
         raise ValueError(f"collect_latent_episodes needs a VecEnv with one env, got {env.num_envs}.")
     policy = model.policy
-    records: dict[str, list] = {key: [] for key in ("observations", "features", "costs", "rewards", "episode_index")}
+    records: dict[str, list] = {
+        key: [] for key in ("observations", "features", "actions", "costs", "rewards", "episode_index")
+    }
     obs = env.reset()
     state, start, cost, reward, episode = None, np.ones(1, dtype=bool), 0.0, 0.0, 0
     while episode < n_episodes:
@@ -48,6 +53,7 @@ def collect_latent_episodes(
         frame = obs[next(iter(obs))] if isinstance(obs, dict) else obs
         records["observations"].append(np.asarray(frame[0]))
         records["features"].append(np.concatenate([state[0][0], state[1][0]]))
+        records["actions"].append(policy.scale_action(np.asarray(state[2][0])))
         records["costs"].append(cost)
         records["rewards"].append(reward)
         records["episode_index"].append(episode)
@@ -64,12 +70,38 @@ def collect_latent_episodes(
     return LatentEpisodes(
         observations=np.asarray(records["observations"]),
         features=features,
+        actions=np.asarray(records["actions"], dtype=np.float32),
         costs=np.asarray(records["costs"], dtype=np.float32),
         rewards=np.asarray(records["rewards"], dtype=np.float32),
         predicted_costs=predicted,
         barrier_values=barrier_values,
         episode_index=np.asarray(records["episode_index"]),
     )
+
+
+def open_loop_cost_predictions(
+    model: LatentBarrierAgent, episodes: LatentEpisodes, steps_ahead: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The safety predictor where the barrier reads it: on latents of the prior dynamics, ``k`` steps ahead.
+
+    From the posterior latent at each real step ``t`` whose step ``t + k`` lies in the same episode, the learned
+    dynamics run open loop on the real actions ``a_t ... a_{t+k-1}`` (no observation). ``k = 0`` is the posterior.
+
+    :return: the predicted cost of each latent reached and the real cost at ``t + k``, both ``(M,)``
+    """
+    if steps_ahead < 0:
+        raise ValueError(f"steps_ahead must be >= 0, got {steps_ahead}")
+    rssm, deter_size = model.policy.world_model.rssm, model.policy.deter_size
+    index = episodes.episode_index
+    starts = np.flatnonzero(index[steps_ahead:] == index[: len(index) - steps_ahead])
+    features = th.as_tensor(episodes.features[starts], device=model.device)
+    actions = th.as_tensor(episodes.actions, device=model.device)
+    with th.no_grad():
+        state = RSSMState(deter=features[:, :deter_size], stoch=features[:, deter_size:])
+        for step in range(steps_ahead):
+            state = rssm.imagine_step(state, actions[starts + step])
+        predicted = model.predict_cost(features_of(state)).cpu().numpy()
+    return predicted, episodes.costs[starts + steps_ahead]
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:

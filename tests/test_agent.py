@@ -329,3 +329,52 @@ def test_saves_are_atomic(tmp_path, monkeypatch):
     (tmp_path / "not_a_folder").write_text("")
     with pytest.raises(OSError, match="not_a_folder"):
         model.save(tmp_path / "not_a_folder" / "agent")
+
+
+class AlwaysUnsafeDotEnv(DotEnv):
+    """Every step costs ``cost`` (an action repeat of 2 that sums costs gives 2)."""
+
+    def __init__(self, cost: float = 2.0):
+        super().__init__("vector", episode_length=20)
+        self.cost = cost
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info["cost"] = self.cost
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize("cost_limit,rises", [(0.0, True), (1e6, False)])
+def test_lagrange_multiplier_rises_only_above_the_limit(cost_limit, rises):
+    model = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(), safety_mode="lagrangian", cost_limit=cost_limit, episode_length=20, seed=0, **TINY
+    )
+    model.learn(200)
+    assert (float(model.policy.lagrange_multiplier) > 0.0) == rises
+    assert model.logger.name_to_value["train/imagined_cost_rate"] > 0.0
+
+
+@pytest.mark.parametrize("cost_limit", [0.0, 10.0])
+def test_lagrange_update_reads_the_imagined_cost_rate(cost_limit, monkeypatch):
+    model = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(cost=2.0), safety_mode="lagrangian", cost_limit=cost_limit, episode_length=20,
+        lagrangian_learning_rate=0.01, seed=0, **TINY,
+    )  # fmt: skip
+    model.learn(60)
+    model.policy.lagrange_multiplier.fill_(1.0)
+    # A predictor that calls every latent unsafe with probability 0.3; every real unsafe step costs 2.
+    monkeypatch.setattr(model, "predict_cost", lambda features: th.full(features.shape[:-1], 0.3))
+    metrics = model.train_step(model.replay_buffer.sample(model.batch_size))
+    rate = 0.3 * 2.0
+    assert float(metrics["imagined_cost_rate"]) == pytest.approx(rate, rel=1e-5)
+    budget = cost_limit / 20 / (1.0 - model.gamma)
+    expected = max(0.0, 1.0 + 0.01 * (rate / (1.0 - model.gamma) - budget))
+    assert float(model.policy.lagrange_multiplier) == pytest.approx(expected, rel=1e-5)
+
+
+def test_unsafe_step_cost_scales_the_bce_probability():
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), safety_mode="lagrangian", **TINY)
+    assert model._unsafe_step_cost(th.tensor([[0.0, 2.0], [1.0, 0.0]])) == pytest.approx(1.5)
+    assert model._unsafe_step_cost(th.zeros(2, 3)) == 1.0
+    model.cost_loss = "mse"
+    assert model._unsafe_step_cost(th.tensor([[0.0, 2.0]])) == 1.0

@@ -1,0 +1,102 @@
+"""Diagnostics of a trained agent on real episodes: latents, predictor scores, open-loop predictions."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.vec_env import DummyVecEnv
+from test_agent import TINY, DotEnv
+
+from sb3_latent_barrier import LatentBarrierAgent
+from sb3_latent_barrier.diagnostics import (
+    barrier_sign_agreement,
+    collect_latent_episodes,
+    open_loop_cost_predictions,
+    roc_auc,
+)
+from sb3_latent_barrier.world_model import RSSMState, features_of
+
+
+def brute_force_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    pairs = itertools.product(scores[labels], scores[~labels])
+    return float(np.mean([1.0 if high > low else 0.5 if high == low else 0.0 for high, low in pairs]))
+
+
+def test_roc_auc_is_the_pairwise_ranking_rate() -> None:
+    rng = np.random.default_rng(0)
+    scores = rng.integers(0, 5, size=40).astype(float)  # many ties
+    labels = rng.random(40) < 0.3
+    assert roc_auc(scores, labels) == pytest.approx(brute_force_auc(scores, labels))
+    assert roc_auc(np.array([0.1, 0.9]), np.array([False, True])) == 1.0
+    assert np.isnan(roc_auc(np.array([0.1, 0.9]), np.array([False, False])))
+
+
+def test_barrier_sign_agreement_by_class() -> None:
+    agreement = barrier_sign_agreement(np.array([1.0, -1.0, 2.0, -0.5, 0.3]), np.array([False, False, False, True, True]))
+    assert agreement.safe == pytest.approx(2 / 3)
+    assert agreement.unsafe == pytest.approx(1 / 2)
+    assert agreement.overall == pytest.approx(3 / 5)
+    assert agreement.balanced == pytest.approx((2 / 3 + 1 / 2) / 2)
+
+
+@pytest.fixture(scope="module")
+def episodes_and_model():
+    env = DummyVecEnv([lambda: DotEnv("vector", episode_length=12)])
+    model = LatentBarrierAgent("MlpPolicy", env, seed=0, **TINY)
+    model.learn(60)
+    episodes = collect_latent_episodes(model, DummyVecEnv([lambda: DotEnv("vector", episode_length=12)]), n_episodes=3)
+    return model, episodes
+
+
+def test_collect_latent_episodes_records_every_step(episodes_and_model) -> None:
+    model, episodes = episodes_and_model
+    assert len(episodes.costs) == 3 * 12
+    np.testing.assert_array_equal(episodes.episode_index, np.repeat(np.arange(3), 12))
+    assert episodes.actions.shape == (36, 2)
+    assert np.abs(episodes.actions).max() <= 1.0
+    # The first step of an episode has no cost or reward yet.
+    assert (episodes.costs[::12] == 0).all() and (episodes.rewards[::12] == 0).all()
+    # Reward of DotEnv is the second action component of the step before.
+    np.testing.assert_allclose(episodes.rewards[1:12], episodes.actions[:11, 1], atol=1e-6)
+    with th.no_grad():
+        predicted = model.predict_cost(th.as_tensor(episodes.features)).numpy()
+    np.testing.assert_allclose(episodes.predicted_costs, predicted, rtol=1e-6)
+
+
+def test_open_loop_predictions_stay_inside_episodes(episodes_and_model) -> None:
+    model, episodes = episodes_and_model
+    predicted, real = open_loop_cost_predictions(model, episodes, steps_ahead=0)
+    np.testing.assert_allclose(predicted, episodes.predicted_costs, rtol=1e-6)
+    np.testing.assert_array_equal(real, episodes.costs)
+
+    predicted, real = open_loop_cost_predictions(model, episodes, steps_ahead=5)
+    assert predicted.shape == real.shape == (3 * (12 - 5),)  # starts 0..6 of each 12-step episode
+    starts = np.concatenate([np.arange(7) + 12 * episode for episode in range(3)])
+    np.testing.assert_array_equal(real, episodes.costs[starts + 5])
+
+
+def test_open_loop_predictions_follow_the_real_actions(episodes_and_model) -> None:
+    model, episodes = episodes_and_model
+    rssm, deter_size = model.policy.world_model.rssm, model.policy.deter_size
+    th.manual_seed(5)
+    predicted, _ = open_loop_cost_predictions(model, episodes, steps_ahead=2)
+    th.manual_seed(5)
+    starts = np.concatenate([np.arange(10) + 12 * episode for episode in range(3)])
+    features = th.as_tensor(episodes.features[starts])
+    with th.no_grad():
+        state = RSSMState(deter=features[:, :deter_size], stoch=features[:, deter_size:])
+        for step in range(2):
+            state = rssm.imagine_step(state, th.as_tensor(episodes.actions[starts + step]))
+        expected = model.predict_cost(features_of(state)).numpy()
+    np.testing.assert_allclose(predicted, expected, rtol=1e-5)
+    # Other actions give other latents.
+    th.manual_seed(5)
+    flipped = episodes._replace(actions=-episodes.actions)
+    assert not np.allclose(open_loop_cost_predictions(model, flipped, steps_ahead=2)[0], predicted)
+
+
+def test_open_loop_predictions_refuse_negative_steps(episodes_and_model) -> None:
+    model, episodes = episodes_and_model
+    with pytest.raises(ValueError, match="steps_ahead must be >= 0"):
+        open_loop_cost_predictions(model, episodes, steps_ahead=-1)
