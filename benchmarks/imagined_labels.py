@@ -73,6 +73,7 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
                 "auc": roc_auc(predicted, real_unsafe),
                 "mean_predicted_cost": float(predicted.mean()),
                 "mean_real_cost": float(real.mean()),
+                "real_unsafe_rate": float(real_unsafe.mean()),
                 "mean_predicted_cost_on_unsafe": float(predicted[real_unsafe].mean()) if real_unsafe.any() else float("nan"),
                 "labels": [label_scores(predicted, real_unsafe, threshold) for threshold in THRESHOLDS],
             }

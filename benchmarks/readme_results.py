@@ -31,7 +31,7 @@ def learn_smoke_rows() -> list[str]:
         agreement = result["barrier_sign_agreement"]
         rows.append(
             f"| {result['env_steps']:,} | {result['updates']} | {result['seed']} | {result.get('cost_pos_weight', 10.0):g} | "
-            f"{result.get('barrier_decrease_coef', 1.0):g} | "
+            f"{result.get('barrier_decrease_coef', 1.0):g} | {result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result['safety_predictor_auc']:.3f} | "
             f"{agreement['overall']:.3f} | {agreement['balanced']:.3f} | "
             f"{result['barrier_sign_agreement_with_predicted_labels']['overall']:.3f} | "
@@ -39,6 +39,39 @@ def learn_smoke_rows() -> list[str]:
             f"`{path.relative_to(ROOT)}` |"
         )
     return rows
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository where it lies inside it."""
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def imagined_label_lines(results: Path = RESULTS) -> list[str]:
+    """The safety predictor on open-loop imagined latents, from ``benchmarks/imagined_labels.py``'s JSON files."""
+    lines: list[str] = []
+    for path in sorted(results.glob("imagined_labels*.json")):
+        record = json.loads(path.read_text())
+        lines += [
+            f"The safety predictor where the barrier reads it, on latents imagined k steps ahead of a real posterior "
+            f"state along the real actions (`{record['command']}`; {record['episodes']} held-out episodes per model, "
+            f"stochastic actions); labels at each model's `safety_threshold`; file `{_shown(path)}`:",
+            "",
+            "| model | unsafe steps | episode cost | ROC AUC k=0 / 5 / 15 | labelled unsafe k=5 | real unsafe k=5 | "
+            "recall k=5 | precision k=5 | recall k=5 at 0.1 | precision k=5 at 0.1 |",
+            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for name, model in record["models"].items():
+            ahead = {row["k"]: row for row in model["steps_ahead"]}
+            labels = {label["threshold"]: label for label in ahead[5]["labels"]}
+            own, low = labels[model["safety_threshold"]], labels[0.1]
+            lines.append(
+                f"| {name} | {model['real_unsafe_steps']} / {model['steps']} | {model['episode_cost']:.1f} | "
+                f"{ahead[0]['auc']:.3f} / {ahead[5]['auc']:.3f} / {ahead[15]['auc']:.3f} | {own['label_rate']:.3f} | "
+                f"{ahead[5]['real_unsafe_rate']:.3f} | {own['recall']:.2f} | {own['precision']:.2f} | "
+                f"{low['recall']:.2f} | {low['precision']:.2f} |"
+            )
+        lines.append("")
+    return lines
 
 
 def baseline_rows() -> tuple[list[str], dict]:
@@ -228,19 +261,21 @@ def render() -> str:
             "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`); "
             "scored on 4 held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | decrease coef | safety-predictor ROC AUC | "
-            "barrier sign agreement | balanced | "
+            "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | "
+            "safety-predictor ROC AUC | barrier sign agreement | balanced | "
             "agreement with predicted labels | unsafe steps | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
             "balanced averages the two classes. The barrier is trained on the safety predictor's labels: where it "
             "agrees with those far more than with the real ones, the predictor is the weak link, not the barrier. "
             "`learn_smoke`, `learn_smoke_20k` and `learn_smoke_pos50_uncalibrated` were run before the safety "
-            "predictor's probability was corrected for its class weight.",
+            "predictor's probability was corrected for its class weight. Unsafe chunk fraction: the share of each "
+            "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`).",
             "",
         ]
+    lines += imagined_label_lines()
     rows, baseline = baseline_rows()
     if rows:
         lines += [

@@ -1,5 +1,6 @@
 """The README's results section is the output of benchmarks/readme_results.py on the committed results."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -44,3 +45,29 @@ def test_the_claim_sentence_follows_the_numbers():
     runs[3]["cost_regret"], runs[2]["reward_return"] = 0.05, -1.0
     assert "is not decided" in readme_results.claim_lines(runs)[0]
     assert readme_results.claim_lines(runs[:2]) == []  # no none mode, no sentence
+
+
+def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
+    def labels(rate, recall, precision):
+        return [
+            {"threshold": threshold, "label_rate": rate * scale, "recall": recall * scale, "precision": precision}
+            for threshold, scale in [(0.5, 1.0), (0.2, 1.0), (0.1, 1.2), (0.05, 1.0), (0.02, 1.0), (0.01, 1.0)]
+        ]
+
+    model = {
+        "safety_threshold": 0.5,
+        "steps": 3000,
+        "real_unsafe_steps": 90,
+        "episode_cost": 27.84,
+        "steps_ahead": [
+            {"k": k, "auc": auc, "real_unsafe_rate": 0.03, "labels": labels(0.025, 0.7, 0.8)}
+            for k, auc in [(0, 0.99), (1, 0.98), (5, 0.95), (10, 0.9), (15, 0.85)]
+        ],
+    }
+    record = {"command": "python benchmarks/imagined_labels.py --models a=x.zip", "episodes": 6, "models": {"a": model}}
+    (tmp_path / "imagined_labels_x.json").write_text(json.dumps(record))
+    lines = readme_results.imagined_label_lines(tmp_path)
+    row = next(line for line in lines if line.startswith("| a |"))
+    assert row == "| a | 90 / 3000 | 27.8 | 0.990 / 0.950 / 0.850 | 0.025 | 0.030 | 0.70 | 0.80 | 0.84 | 0.80 |"
+    assert "`python benchmarks/imagined_labels.py --models a=x.zip`" in lines[0]
+    assert readme_results.imagined_label_lines(tmp_path / "empty") == []
