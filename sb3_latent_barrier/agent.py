@@ -628,7 +628,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         if imagined_cost_rate is not None:
             # The constraint is read off the imagined per-step cost rate, as the discounted value a policy with
             # that rate has (rate / (1 - gamma), on the budget's scale): the cost critic's bootstrapped value
-            # lags far behind it for the first thousands of updates and kept the multiplier at 0.
+            # lags far behind it for the first thousands of updates, which would hold the multiplier at 0.
             cost_value = float(imagined_cost_rate.detach()) / (1.0 - self.gamma)
             multiplier = lagrange_update(
                 float(policy.lagrange_multiplier),

@@ -2,7 +2,8 @@
 What the latent model and the barrier see on real episodes: roll a trained agent out, keep
 its posterior latent at every step, and score the safety predictor (ROC AUC against the real
 cost labels), the barrier (sign agreement: ``B > 0`` on safe steps, ``B < 0`` on unsafe ones)
-and the decoder (real vs reconstructed frames).
+and the decoder (real vs reconstructed frames); and score the safety predictor where the barrier
+reads it, on latents the learned dynamics imagine open loop from those posteriors.
 """
 
 from __future__ import annotations
