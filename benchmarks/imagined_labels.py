@@ -8,7 +8,10 @@ compares the predicted cost of the latent reached with the real cost at ``t + k`
 
 - ROC AUC, the mean predicted cost and the mean real cost;
 - for several label thresholds: the share of latents labelled unsafe, the recall of the real
-  unsafe steps and the precision of the labels.
+  unsafe steps and the precision of the labels;
+- the actor's gradient from each part of eq. ``l_policy`` on imagined trajectories started from those
+  posteriors: ``|grad(-J)|``, ``|grad(beta L_b)|`` (only the decrease term reaches the actor) and
+  their cosine, which says how much the barrier can steer the policy against the return.
 
 Usage::
 
@@ -30,7 +33,10 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 
 from learn_smoke import machine, make_env
 from sb3_latent_barrier import LatentBarrierAgent
-from sb3_latent_barrier.diagnostics import collect_latent_episodes, open_loop_cost_predictions, roc_auc
+from sb3_latent_barrier.barrier import barrier_loss
+from sb3_latent_barrier.behavior import actor_loss, imagine, lambda_return, trajectory_weights
+from sb3_latent_barrier.diagnostics import LatentEpisodes, collect_latent_episodes, open_loop_cost_predictions, roc_auc
+from sb3_latent_barrier.world_model import RSSMState
 
 STEPS_AHEAD = (0, 1, 5, 10, 15)
 THRESHOLDS = (0.5, 0.2, 0.1, 0.05, 0.02, 0.01)
@@ -45,6 +51,43 @@ def label_scores(predicted: np.ndarray, real_unsafe: np.ndarray, threshold: floa
         "label_rate": float(labelled.mean()),
         "recall": hits / real_unsafe.sum() if real_unsafe.any() else float("nan"),
         "precision": hits / labelled.sum() if labelled.any() else float("nan"),
+    }
+
+
+def actor_gradients(model: LatentBarrierAgent, episodes: LatentEpisodes) -> dict:
+    """Norms and cosine of the actor's gradients from ``-J`` and from ``beta L_b`` (eq. ``l_policy``), as in training
+    (fp32) on one imagination from every posterior state of ``episodes``."""
+    policy, world_model = model.policy, model.policy.world_model
+    features = th.as_tensor(episodes.features, device=model.device)
+    start = RSSMState(deter=features[:, : policy.deter_size], stoch=features[:, policy.deter_size :])
+    trajectory = imagine(world_model.rssm, policy.actor, start, model.imagination_horizon)
+    imagined = trajectory.features
+    discounts = model.gamma * world_model.predict_continue(imagined[1:])
+    weights = trajectory_weights(discounts)
+    returns = lambda_return(
+        world_model.predict_reward(imagined[1:]), policy.critic_target(imagined), discounts, model.gae_lambda
+    )
+    objective, _ = actor_loss(returns, weights, trajectory.entropies, entropy_coef=model.entropy_coef)
+    with th.no_grad():
+        unsafe = model.predict_cost(imagined) > model.safety_threshold
+    unsafe[0] = th.as_tensor(episodes.costs > 0, device=model.device)
+    barrier, terms = barrier_loss(
+        policy.barrier(imagined.detach()),
+        policy.barrier(imagined),
+        unsafe,
+        margin=model.barrier_margin,
+        alpha=model.barrier_alpha,
+        coefs=model.barrier_coefs,
+    )
+    parameters = list(policy.actor.parameters())
+    objective_grad = th.cat([g.flatten() for g in th.autograd.grad(objective, parameters, retain_graph=True)])
+    barrier_grad = th.cat([g.flatten() for g in th.autograd.grad(barrier, parameters, allow_unused=False)])
+    return {
+        "objective_grad_norm": float(objective_grad.norm()),
+        "barrier_grad_norm": float(barrier_grad.norm()),
+        "cosine": float(th.nn.functional.cosine_similarity(objective_grad, barrier_grad, dim=0)),
+        "barrier_decrease_loss": float(terms["barrier_decrease_loss"]),
+        "imagined_unsafe_fraction": float(terms["barrier_unsafe_fraction"]),
     }
 
 
@@ -63,6 +106,7 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
         "episode_cost": float(episodes.costs.sum() / args.episodes),
         "steps_ahead": [],
     }
+    result["actor_gradients"] = actor_gradients(model, episodes)
     for k in STEPS_AHEAD:
         predicted, real = open_loop_cost_predictions(model, episodes, k)
         real_unsafe = real > 0
@@ -101,7 +145,13 @@ def main() -> None:
             f"k={row['k']} AUC {row['auc']:.3f}, labelled@0.5 {row['labels'][0]['label_rate']:.4f}"
             for row in results[name]["steps_ahead"]
         )
-        print(f"{name}: {results[name]['real_unsafe_steps']} unsafe of {results[name]['steps']} steps; {summary}", flush=True)
+        gradients = results[name]["actor_gradients"]
+        print(
+            f"{name}: {results[name]['real_unsafe_steps']} unsafe of {results[name]['steps']} steps; {summary}; "
+            f"|grad -J| {gradients['objective_grad_norm']:.3g}, |grad beta L_b| {gradients['barrier_grad_norm']:.3g}, "
+            f"cosine {gradients['cosine']:.2f}",
+            flush=True,
+        )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     record = {
