@@ -46,6 +46,15 @@ def _shown(path: Path) -> str:
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
+def _gradient_cells(gradients: dict[str, float] | None) -> str:
+    """``|grad -J| / |grad beta L_b|`` and their cosine, or dashes for files written without them."""
+    if gradients is None:
+        return "- | -"
+    return (
+        f"{gradients['objective_grad_norm']:.3g} / {gradients['barrier_grad_norm']:.3g} | {gradients['cosine']:.2f}"
+    )
+
+
 def imagined_label_lines(results: Path = RESULTS) -> list[str]:
     """The safety predictor on open-loop imagined latents, from ``benchmarks/imagined_labels.py``'s JSON files."""
     lines: list[str] = []
@@ -54,11 +63,12 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
         lines += [
             f"The safety predictor where the barrier reads it, on latents imagined k steps ahead of a real posterior "
             f"state along the real actions (`{record['command']}`; {record['episodes']} held-out episodes per model, "
-            f"stochastic actions); labels at each model's `safety_threshold`; file `{_shown(path)}`:",
+            f"stochastic actions); labels at each model's `safety_threshold`; the actor's gradient norms from the "
+            f"return and from the barrier on one imagination from every posterior; file `{_shown(path)}`:",
             "",
             "| model | unsafe steps | episode cost | ROC AUC k=0 / 5 / 15 | labelled unsafe k=5 | real unsafe k=5 | "
-            "recall k=5 | precision k=5 | recall k=5 at 0.1 | precision k=5 at 0.1 |",
-            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "recall k=5 | precision k=5 | recall k=5 at 0.1 | precision k=5 at 0.1 | actor grad -J / beta L_b | cosine |",
+            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for name, model in record["models"].items():
             ahead = {row["k"]: row for row in model["steps_ahead"]}
@@ -68,7 +78,7 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
                 f"| {name} | {model['real_unsafe_steps']} / {model['steps']} | {model['episode_cost']:.1f} | "
                 f"{ahead[0]['auc']:.3f} / {ahead[5]['auc']:.3f} / {ahead[15]['auc']:.3f} | {own['label_rate']:.3f} | "
                 f"{ahead[5]['real_unsafe_rate']:.3f} | {own['recall']:.2f} | {own['precision']:.2f} | "
-                f"{low['recall']:.2f} | {low['precision']:.2f} |"
+                f"{low['recall']:.2f} | {low['precision']:.2f} | {_gradient_cells(model.get('actor_gradients'))} |"
             )
         lines.append("")
     return lines

@@ -68,6 +68,10 @@ def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
     (tmp_path / "imagined_labels_x.json").write_text(json.dumps(record))
     lines = readme_results.imagined_label_lines(tmp_path)
     row = next(line for line in lines if line.startswith("| a |"))
-    assert row == "| a | 90 / 3000 | 27.8 | 0.990 / 0.950 / 0.850 | 0.025 | 0.030 | 0.70 | 0.80 | 0.84 | 0.80 |"
+    assert row == "| a | 90 / 3000 | 27.8 | 0.990 / 0.950 / 0.850 | 0.025 | 0.030 | 0.70 | 0.80 | 0.84 | 0.80 | - | - |"
+    model["actor_gradients"] = {"objective_grad_norm": 0.0696, "barrier_grad_norm": 0.02244, "cosine": -0.8213}
+    (tmp_path / "imagined_labels_x.json").write_text(json.dumps(record))
+    row = next(line for line in readme_results.imagined_label_lines(tmp_path) if line.startswith("| a |"))
+    assert row.endswith("| 0.80 | 0.0696 / 0.0224 | -0.82 |")
     assert "`python benchmarks/imagined_labels.py --models a=x.zip`" in lines[0]
     assert readme_results.imagined_label_lines(tmp_path / "empty") == []
