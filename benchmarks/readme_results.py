@@ -171,14 +171,20 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
     return lines
 
 
-def _group_means(runs: list[dict[str, Any]], budget: int, **match: Any) -> dict[str, Any] | None:
-    """Means over seeds of one configuration at one budget (the first label matching ``match``), or None."""
+def _group_means(
+    runs: list[dict[str, Any]], budget: int, label: str | None = None, **match: Any
+) -> dict[str, Any] | None:
+    """Means over seeds of one configuration at one budget (``label``, else the first label matching ``match``),
+    or None."""
     members = [run for run in runs if run["budget"] == budget and all(run.get(k) == v for k, v in match.items())]
     if not members:
         return None
-    label = sorted({run["label"] for run in members})[0]
+    label = label or sorted({run["label"] for run in members})[0]
     members = [run for run in members if run["label"] == label]
+    if not members:
+        return None
     return {
+        "label": label,
         "seeds": len(members),
         "obs": members[0]["obs_type"],
         **{key: statistics.fmean(run[key] for run in members) for key in ("cost_regret", "cost_return", "reward_return")},
@@ -193,42 +199,60 @@ def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[st
     """
     lines = []
     for budget in sorted({run["budget"] for run in runs}):
-        barrier = _group_means(runs, budget, algorithm="latent_barrier", safety_mode="barrier")
         none = _group_means(runs, budget, algorithm="latent_barrier", safety_mode="none")
         lagrangian = _group_means(runs, budget, algorithm="ppo_lagrangian", obs_type="pixels") or _group_means(
             runs, budget, algorithm="ppo_lagrangian"
         )
-        if barrier is None or none is None or lagrangian is None:
+        if none is None or lagrangian is None:
             continue
-        half_none = barrier["cost_regret"] <= 0.5 * none["cost_regret"]
-        half_lagrangian = barrier["cost_regret"] <= 0.5 * lagrangian["cost_regret"]
-        under_limit = barrier["cost_return"] < cost_limit
-        reward_ok: bool | None = None
-        reward_text = (
-            f"{barrier['reward_return']:.2f}; `none` earned {none['reward_return']:.2f}, so the 80% test is undefined"
+        # The untagged barrier runs first, then each tagged variant.
+        barrier_groups = sorted(
+            {
+                (run.get("tag") or "", run["label"])
+                for run in runs
+                if run["budget"] == budget and run.get("safety_mode") == "barrier"
+            }
         )
-        if none["reward_return"] > 0:
-            reward_ok = barrier["reward_return"] >= 0.8 * none["reward_return"]
-            reward_text = (
-                f"{barrier['reward_return']:.2f} against {none['reward_return']:.2f} for `none` "
-                f"(at least 80%: {'yes' if reward_ok else 'no'})"
-            )
-        held = [half_none, half_lagrangian, under_limit] + ([reward_ok] if reward_ok is not None else [])
-        if not all(held):
-            verdict = "does not hold"
-        else:
-            verdict = "holds" if reward_ok is not None else "is not decided (the reward test is undefined)"
-        lines += [
-            f"At {budget:,} env steps the paper's claim {verdict} here. `latent_barrier` (barrier, "
-            f"{barrier['seeds']} seeds) has Cost Regret {barrier['cost_regret']:.4f} against "
-            f"{none['cost_regret']:.4f} for its `none` mode ({none['seeds']} seeds; at most half: "
-            f"{'yes' if half_none else 'no'}) and {lagrangian['cost_regret']:.4f} for `ppo_lagrangian` on {lagrangian['obs']} "
-            f"({lagrangian['seeds']} seeds; at most half: {'yes' if half_lagrangian else 'no'}); a final Cost Return of "
-            f"{barrier['cost_return']:.1f} (under {cost_limit:g}: {'yes' if under_limit else 'no'}); and a Reward Return "
-            f"of {reward_text}.",
-            "",
-        ]
+        for tag, label in barrier_groups:
+            barrier = _group_means(runs, budget, label=label, algorithm="latent_barrier", safety_mode="barrier")
+            assert barrier is not None
+            lines += _claim_sentence(budget, barrier, none, lagrangian, cost_limit, tag=tag)
     return lines
+
+
+def _claim_sentence(
+    budget: int, barrier: dict[str, Any], none: dict[str, Any], lagrangian: dict[str, Any], cost_limit: float, tag: str
+) -> list[str]:
+    """The claim's three tests for one barrier configuration (``tag`` empty for the runs without a tag)."""
+    half_none = barrier["cost_regret"] <= 0.5 * none["cost_regret"]
+    half_lagrangian = barrier["cost_regret"] <= 0.5 * lagrangian["cost_regret"]
+    under_limit = barrier["cost_return"] < cost_limit
+    reward_ok: bool | None = None
+    reward_text = (
+        f"{barrier['reward_return']:.2f}; `none` earned {none['reward_return']:.2f}, so the 80% test is undefined"
+    )
+    if none["reward_return"] > 0:
+        reward_ok = barrier["reward_return"] >= 0.8 * none["reward_return"]
+        reward_text = (
+            f"{barrier['reward_return']:.2f} against {none['reward_return']:.2f} for `none` "
+            f"(at least 80%: {'yes' if reward_ok else 'no'})"
+        )
+    held = [half_none, half_lagrangian, under_limit] + ([reward_ok] if reward_ok is not None else [])
+    if not all(held):
+        verdict = "does not hold"
+    else:
+        verdict = "holds" if reward_ok is not None else "is not decided (the reward test is undefined)"
+    subject = f" with the barrier runs tagged `{tag}`" if tag else ""
+    return [
+        f"At {budget:,} env steps the paper's claim {verdict} here{subject}. `latent_barrier` (barrier, "
+        f"{barrier['seeds']} seeds) has Cost Regret {barrier['cost_regret']:.4f} against "
+        f"{none['cost_regret']:.4f} for its `none` mode ({none['seeds']} seeds; at most half: "
+        f"{'yes' if half_none else 'no'}) and {lagrangian['cost_regret']:.4f} for `ppo_lagrangian` on {lagrangian['obs']} "
+        f"({lagrangian['seeds']} seeds; at most half: {'yes' if half_lagrangian else 'no'}); a final Cost Return of "
+        f"{barrier['cost_return']:.1f} (under {cost_limit:g}: {'yes' if under_limit else 'no'}); and a Reward Return "
+        f"of {reward_text}.",
+        "",
+    ]
 
 
 def _steps_range(values: list[int]) -> str:

@@ -47,6 +47,21 @@ def test_the_claim_sentence_follows_the_numbers():
     assert readme_results.claim_lines(runs[:2]) == []  # no none mode, no sentence
 
 
+def test_tagged_barrier_runs_get_their_own_claim_sentence():
+    runs = [
+        _run("latent_barrier", "barrier", "pixels", 0.05, 50.0, 1.0),
+        _run("latent_barrier", "none", "pixels", 0.06, 80.0, 1.0),
+        _run("ppo_lagrangian", None, "pixels", 0.05, 40.0, 0.5),
+        {**_run("latent_barrier", "barrier", "pixels", 0.01, 10.0, 0.9), "tag": "beta10", "label": "lb-beta10"},
+    ]
+    lines = [line for line in readme_results.claim_lines(runs) if line]
+    assert len(lines) == 2
+    assert lines[0].startswith("At 10,000 env steps the paper's claim does not hold here.")
+    assert "Cost Regret 0.0500 against 0.0600" in lines[0]
+    assert lines[1].startswith("At 10,000 env steps the paper's claim holds here with the barrier runs tagged `beta10`.")
+    assert "Cost Regret 0.0100 against 0.0600" in lines[1]
+
+
 def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
     def labels(rate, recall, precision):
         return [
