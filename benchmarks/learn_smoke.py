@@ -73,6 +73,9 @@ def main() -> None:
     parser.add_argument(
         "--unsafe-chunk-fraction", type=float, default=0.0, help="share of each batch drawn from chunks with a cost"
     )
+    parser.add_argument(
+        "--seed-action-hold", type=int, default=1, help="agent steps each random seed-phase action is held"
+    )
     parser.add_argument("--evaluate-only", action="store_true", help="re-evaluate the model saved in --out")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); 1 on a shared machine")
     args = parser.parse_args()
@@ -110,6 +113,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         safety_mode=args.safety_mode,
         cost_pos_weight=args.cost_pos_weight,
         barrier_coefs=(1.0, args.barrier_decrease_coef, 1.0),
+        seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
         policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
         seed=args.seed,
@@ -128,6 +132,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "cost_pos_weight": args.cost_pos_weight,
         "barrier_decrease_coef": args.barrier_decrease_coef,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
+        "seed_action_hold": args.seed_action_hold,
         "seed": args.seed,
         "train_wall_s": round(train_wall, 1),
         "updates": model._n_updates,

@@ -120,6 +120,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ``J_c - d'``: ``J_c`` the imagined per-step cost rate over ``1 - gamma`` (unsafe probability times the
         batch's mean cost of an unsafe step), ``d'`` the budget ``cost_limit / episode_length / (1 - gamma)``
     :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
+    :param seed_action_hold: agent steps each random action of the seed phase (before ``learning_starts``) is
+        held, redrawn at every episode start; 1 draws a new uniform action every step, as SB3 and Dreamer do. A
+        velocity-driven robot under i.i.d. actions barely leaves its start: on PointGoal1 (action repeat 2) 1 of
+        20 random episodes met a hazard, 14 of 20 with actions held 10 steps, so the safety predictor sees unsafe
+        steps before the actor takes over
     :param actor_learning_rate: actor + barrier learning rate (the paper's code: 8e-5)
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
@@ -181,6 +186,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         episode_length: int = 1000,
         lagrangian_learning_rate: float = 0.01,
         exploration_noise: float = 0.1,
+        seed_action_hold: int = 1,
         actor_learning_rate: float = 8e-5,
         critic_learning_rate: float = 8e-5,
         entropy_coef: float = 1e-4,
@@ -215,6 +221,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             gamma=gamma,
             gae_lambda=gae_lambda,
             exploration_noise=exploration_noise,
+            seed_action_hold=seed_action_hold,
             episode_length=episode_length,
         )
         super().__init__(
@@ -253,6 +260,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.episode_length = episode_length
         self.lagrangian_learning_rate = lagrangian_learning_rate
         self.exploration_noise = exploration_noise
+        self.seed_action_hold = seed_action_hold
+        # The seed phase's held random actions (scaled to [-1, 1]) and how many steps each env has held its own.
+        self._held_actions: np.ndarray | None = None
+        self._held_steps: np.ndarray | None = None
         self.actor_learning_rate = actor_learning_rate
         self.critic_learning_rate = critic_learning_rate
         self.entropy_coef = entropy_coef
@@ -288,6 +299,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         gamma: float,
         gae_lambda: float,
         exploration_noise: float,
+        seed_action_hold: int,
         episode_length: int,
     ) -> None:
         if safety_mode not in SAFETY_MODES:
@@ -302,7 +314,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 f"barrier_coefs must be three finite non-negative weights (safe, decrease, unsafe), got {coefs}."
             )
         for name, value in (("sequence_length", sequence_length), ("batch_size", batch_size),
-                            ("imagination_horizon", imagination_horizon), ("episode_length", episode_length)):
+                            ("imagination_horizon", imagination_horizon), ("episode_length", episode_length),
+                            ("seed_action_hold", seed_action_hold)):
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
         if not 0.0 <= gamma < 1.0:
@@ -353,14 +366,14 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     ) -> tuple[np.ndarray, np.ndarray]:
         """Filter the last observation through the RSSM and act (Alg. 1: the actor's action plus noise).
 
-        Before ``learning_starts`` the action is uniform random and nothing is filtered; when the actor takes
-        over mid-episode its latent starts from zero, as every sampled training chunk does.
+        Before ``learning_starts`` the action is uniform random (see :meth:`_seed_action`) and nothing is
+        filtered; when the actor takes over mid-episode its latent starts from zero, as every sampled training
+        chunk does.
         """
         assert self._last_obs is not None, "self._last_obs was not set"
         if self.num_timesteps < learning_starts:
             self._latent_state = None
-            scaled_action = self.policy.scale_action(np.array([self.action_space.sample() for _ in range(n_envs)]))
-            scaled_action = scaled_action.astype(np.float32)
+            scaled_action = self._seed_action(n_envs)
             return self.policy.unscale_action(scaled_action), scaled_action
         episode_start = th.as_tensor(self._last_episode_starts, dtype=th.float32)
         if self._latent_state is None or self._latent_state.deter.shape[0] != n_envs:
@@ -379,6 +392,23 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             rssm_state.deter, rssm_state.stoch, th.as_tensor(scaled_action, device=self.device).reshape(n_envs, -1)
         )
         return self.policy.unscale_action(scaled_action), scaled_action
+
+    def _seed_action(self, n_envs: int) -> np.ndarray:
+        """A uniform random action per env (scaled), redrawn every ``seed_action_hold`` steps and at episode start.
+
+        Draws come from ``action_space.sample()`` in env order, so ``seed_action_hold=1`` draws exactly SB3's
+        sequence of random actions.
+        """
+        if self._held_actions is None or self._held_steps is None or len(self._held_actions) != n_envs:
+            self._held_actions = np.zeros((n_envs, *self.action_space.shape), dtype=np.float32)  # type: ignore[misc]
+            self._held_steps = np.full(n_envs, self.seed_action_hold, dtype=np.int64)
+        starts = np.asarray(self._last_episode_starts, dtype=bool).reshape(-1)
+        redraw = (self._held_steps >= self.seed_action_hold) | (starts if len(starts) == n_envs else True)
+        for index in np.flatnonzero(redraw):
+            self._held_actions[index] = self.policy.scale_action(self.action_space.sample())
+            self._held_steps[index] = 0
+        self._held_steps += 1
+        return self._held_actions.copy()
 
     def collect_rollouts(
         self,

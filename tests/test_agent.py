@@ -1,5 +1,6 @@
 """LatentBarrierAgent on SB3's API: learn, callbacks, save/load, evaluation, vec envs, bad inputs."""
 
+import itertools
 import warnings
 from typing import ClassVar
 
@@ -378,3 +379,40 @@ def test_unsafe_step_cost_scales_the_bce_probability():
     assert model._unsafe_step_cost(th.zeros(2, 3)) == 1.0
     model.cost_loss = "mse"
     assert model._unsafe_step_cost(th.tensor([[0.0, 2.0]])) == 1.0
+
+
+
+def _seed_phase_episodes(env, n_steps: int, **kwargs) -> list[list[np.ndarray]]:
+    """Per env, the actions of each episode stored during ``n_steps`` of the random seed phase."""
+    model = LatentBarrierAgent("MlpPolicy", env, **{**TINY, "learning_starts": 10_000, **kwargs}, seed=3)
+    model.learn(n_steps)
+    actions = model.replay_buffer.step_arrays["actions"]
+    is_first = model.replay_buffer.step_arrays["is_first"]
+    episodes: list[list[np.ndarray]] = []
+    for env_index in range(env.num_envs):
+        stored = int(model.replay_buffer.positions[env_index])
+        bounds = [*np.flatnonzero(is_first[:stored, env_index]), stored]
+        # A stored episode is its first frame (no action) and then one action per step.
+        episodes.append([actions[begin + 1 : end, env_index] for begin, end in itertools.pairwise(bounds)])
+    return episodes
+
+
+def test_seed_actions_default_to_sb3_uniform_draws():
+    (episode,) = _seed_phase_episodes(DummyVecEnv([lambda: DotEnv("vector")]), 25, train_freq=25)[0]
+    space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    space.seed(3)
+    # Stored actions are scaled to [-1, 1]: float32 rounding only, for this [-1, 1] box.
+    np.testing.assert_allclose(episode, np.array([space.sample() for _ in range(25)]), rtol=0, atol=1e-6)
+    assert len(np.unique(episode[:, 0])) == 25
+
+
+def test_seed_actions_are_held_and_redrawn_at_episode_start():
+    env = DummyVecEnv([lambda: DotEnv("vector", episode_length=7) for _ in range(2)])
+    per_env = _seed_phase_episodes(env, 2 * 14, train_freq=14, seed_action_hold=3)
+    for episodes in per_env:
+        assert [len(episode) for episode in episodes] == [7, 7]
+        # Blocks of 3, 3 and 1 steps from each episode start, each a new draw.
+        blocks = [block for episode in episodes for block in (episode[0:3], episode[3:6], episode[6:7])]
+        assert all(np.all(block == block[0]) for block in blocks)
+        assert len({float(block[0, 0]) for block in blocks}) == len(blocks)
+    assert not np.array_equal(per_env[0][0], per_env[1][0])
