@@ -29,13 +29,16 @@ def learn_smoke_rows() -> list[str]:
     for path in sorted(RESULTS.glob("learn_smoke*/learn_smoke.json")):
         result = json.loads(path.read_text())
         agreement = result["barrier_sign_agreement"]
+        train_costs = result["train_episode_costs"]
+        costly = sum(cost > 0 for cost in train_costs)
         rows.append(
             f"| {result['env_steps']:,} | {result['updates']} | {result['seed']} | {result.get('cost_pos_weight', 10.0):g} | "
             f"{result.get('barrier_decrease_coef', 1.0):g} | {result.get('unsafe_chunk_fraction', 0.0):g} | "
-            f"{result['safety_predictor_auc']:.3f} | "
+            f"{result.get('seed_action_hold', 1)} | {costly} / {len(train_costs)} | {result['safety_predictor_auc']:.3f} | "
             f"{agreement['overall']:.3f} | {agreement['balanced']:.3f} | "
             f"{result['barrier_sign_agreement_with_predicted_labels']['overall']:.3f} | "
-            f"{result['eval_unsafe_steps']} / {result['eval_steps']} | {result['train_wall_s']:.0f} | "
+            f"{result.get('eval_episodes', 4)} | {result['eval_unsafe_steps']} / {result['eval_steps']} | "
+            f"{result['train_wall_s']:.0f} | "
             f"`{path.relative_to(ROOT)}` |"
         )
     return rows
@@ -293,12 +296,12 @@ def render() -> str:
         lines += [
             "What the latent model and the barrier learn on PointGoal1 from pixels, small configuration, "
             "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`); "
-            "scored on 4 held-out episodes:",
+            "scored on held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | "
-            "safety-predictor ROC AUC | barrier sign agreement | balanced | "
-            "agreement with predicted labels | unsafe steps | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | seed action hold | "
+            "training episodes with cost | safety-predictor ROC AUC | barrier sign agreement | balanced | "
+            "agreement with predicted labels | held-out episodes | unsafe steps | train s | file |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -306,7 +309,9 @@ def render() -> str:
             "agrees with those far more than with the real ones, the predictor is the weak link, not the barrier. "
             "`learn_smoke`, `learn_smoke_20k` and `learn_smoke_pos50_uncalibrated` were run before the safety "
             "predictor's probability was corrected for its class weight. Unsafe chunk fraction: the share of each "
-            "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`).",
+            "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
+            "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
+            "SB3's i.i.d. uniform draw).",
             "",
         ]
     lines += imagined_label_lines()
