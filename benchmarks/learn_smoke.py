@@ -62,7 +62,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env-id", default="SafetyBullet/PointGoal1-v0")
     parser.add_argument("--env-steps", type=int, default=20_000, help="environment steps (agent steps x action repeat)")
-    parser.add_argument("--eval-episodes", type=int, default=4)
+    parser.add_argument("--eval-episodes", type=int, default=12, help="held-out episodes scored (500 agent steps each)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--learning-starts", type=int, default=2000, help="random agent steps first (4 seed episodes)")
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")

@@ -122,9 +122,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
     :param seed_action_hold: agent steps each random action of the seed phase (before ``learning_starts``) is
         held, redrawn at every episode start; 1 draws a new uniform action every step, as SB3 and Dreamer do. A
-        velocity-driven robot under i.i.d. actions barely leaves its start: on PointGoal1 (action repeat 2) 1 of
-        20 random episodes met a hazard, 14 of 20 with actions held 10 steps, so the safety predictor sees unsafe
-        steps before the actor takes over
+        velocity-driven robot under i.i.d. actions barely leaves its start: on PointGoal1 (action repeat 2) 2 of
+        20 random episodes met a hazard (farthest 0.70 m from the start on average), 10 of 20 with actions held
+        10 steps (1.72 m; ``benchmarks/seed_exploration.py``), so the safety predictor sees unsafe steps before
+        the actor takes over
     :param actor_learning_rate: actor + barrier learning rate (the paper's code: 8e-5)
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
