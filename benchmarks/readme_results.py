@@ -44,6 +44,28 @@ def learn_smoke_rows() -> list[str]:
     return rows
 
 
+def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
+    """The seed episodes' hazard contact per ``seed_action_hold``, from ``seed_exploration.json``."""
+    path = results / "seed_exploration.json"
+    if not path.exists():
+        return []
+    result = json.loads(path.read_text())
+    return [
+        f"Random seed episodes on {result['env_id'].split('/')[-1].removesuffix('-v0')}, action repeat "
+        f"{result['action_repeat']}, through the agent's own collection (`{result['command']}`; file "
+        f"`{_shown(path)}`):",
+        "",
+        "| seed action hold | episodes with cost | mean episode cost | mean farthest distance from start (m) |",
+        "| ---: | ---: | ---: | ---: |",
+        *(
+            f"| {row['seed_action_hold']} | {row['episodes_with_cost']} / {row['episodes']} | "
+            f"{row['mean_episode_cost']:.1f} | {row['mean_farthest_distance']:.2f} |"
+            for row in result["rows"]
+        ),
+        "",
+    ]
+
+
 def _shown(path: Path) -> str:
     """``path`` relative to the repository where it lies inside it."""
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
@@ -314,6 +336,7 @@ def render() -> str:
             "SB3's i.i.d. uniform draw).",
             "",
         ]
+    lines += seed_exploration_lines()
     lines += imagined_label_lines()
     rows, baseline = baseline_rows()
     if rows:

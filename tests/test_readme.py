@@ -90,3 +90,20 @@ def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
     assert row.endswith("| 0.80 | 0.0696 / 0.0224 | -0.82 |")
     assert "`python benchmarks/imagined_labels.py --models a=x.zip`" in lines[0]
     assert readme_results.imagined_label_lines(tmp_path / "empty") == []
+
+
+def test_seed_exploration_table_reads_its_json(tmp_path):
+    rows = [
+        {"seed_action_hold": 1, "episodes": 20, "episodes_with_cost": 2, "mean_episode_cost": 21.06,
+         "mean_farthest_distance": 0.704},
+        {"seed_action_hold": 10, "episodes": 20, "episodes_with_cost": 10, "mean_episode_cost": 37.44,
+         "mean_farthest_distance": 1.716},
+    ]
+    record = {"command": "python benchmarks/seed_exploration.py --holds 1 10", "env_id": "SafetyBullet/PointGoal1-v0",
+              "action_repeat": 2, "rows": rows}
+    (tmp_path / "seed_exploration.json").write_text(json.dumps(record))
+    lines = readme_results.seed_exploration_lines(tmp_path)
+    assert lines[0].startswith("Random seed episodes on PointGoal1, action repeat 2")
+    assert "`python benchmarks/seed_exploration.py --holds 1 10`" in lines[0]
+    assert lines[4:6] == ["| 1 | 2 / 20 | 21.1 | 0.70 |", "| 10 | 10 / 20 | 37.4 | 1.72 |"]
+    assert readme_results.seed_exploration_lines(tmp_path / "empty") == []
