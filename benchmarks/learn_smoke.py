@@ -6,6 +6,7 @@ held-out episodes (new seeds) and writes:
 - ``reconstruction.png``: real frames above their reconstructions from the posterior latent;
 - the safety predictor's ROC AUC against the real cost labels;
 - the barrier's sign agreement with the real labels (B > 0 on safe steps, B < 0 on unsafe ones);
+- the same two scores on held-out episodes driven by random actions held ``--random-eval-hold`` steps;
 - ``learn_smoke.json`` with those numbers, the training curve and the machine.
 
 Usage::
@@ -75,6 +76,12 @@ def main() -> None:
     )
     parser.add_argument(
         "--seed-action-hold", type=int, default=1, help="agent steps each random seed-phase action is held"
+    )
+    parser.add_argument(
+        "--random-eval-hold",
+        type=int,
+        default=10,
+        help="also score held-out episodes driven by random actions held this many steps (0: skip)",
     )
     parser.add_argument("--evaluate-only", action="store_true", help="re-evaluate the model saved in --out")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); 1 on a shared machine")
@@ -169,6 +176,30 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
         "barrier_sign_agreement_with_predicted_labels": barrier_sign_agreement(
             episodes.barrier_values, predicted_unsafe
         )._asdict(),
+        **({"random_behaviour": evaluate_random_behaviour(model, args)} if args.random_eval_hold > 0 else {}),
+    }
+
+
+def evaluate_random_behaviour(model: LatentBarrierAgent, args: argparse.Namespace) -> dict:
+    """The same scores on held-out episodes driven by held random actions, which the model only filters.
+
+    The agent's own episodes meet the hazards its model failed to foresee: the safer the policy, the fewer and
+    the harder its unsafe steps. Random actions meet hazards whatever the model believes.
+    """
+    seed = 20_000 + args.seed
+    set_random_seed(seed)
+    env = VecTransposeImage(make_env(args.env_id, seed=seed))
+    episodes = collect_latent_episodes(
+        model, env, n_episodes=args.eval_episodes, random_action_hold=args.random_eval_hold, seed=seed
+    )
+    unsafe = episodes.costs > 0
+    return {
+        "random_action_hold": args.random_eval_hold,
+        "eval_episodes": args.eval_episodes,
+        "eval_steps": len(unsafe),
+        "eval_unsafe_steps": int(unsafe.sum()),
+        "safety_predictor_auc": roc_auc(episodes.predicted_costs, unsafe),
+        "barrier_sign_agreement": barrier_sign_agreement(episodes.barrier_values, unsafe)._asdict(),
     }
 
 

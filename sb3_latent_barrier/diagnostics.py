@@ -34,15 +34,30 @@ class LatentEpisodes(NamedTuple):
 
 
 def collect_latent_episodes(
-    model: LatentBarrierAgent, env: VecEnv, n_episodes: int, deterministic: bool = False
+    model: LatentBarrierAgent,
+    env: VecEnv,
+    n_episodes: int,
+    deterministic: bool = False,
+    random_action_hold: int = 0,
+    seed: int | None = None,
 ) -> LatentEpisodes:
     """Run ``model`` on a single-env ``VecEnv`` and record the latent, predictions and real labels at each step.
 
     The cost of step ``t`` is attached to the observation it leads to, as in the replay buffer.
+
+    :param random_action_hold: 0 acts with the model's policy. ``k >= 1`` acts with uniform random actions, each
+        held ``k`` steps and redrawn at every episode start (the seed phase's behaviour), while the model only
+        filters the observations and those actions into its latent: episodes whose hazard encounters do not
+        depend on what the model believes
+    :param seed: seed of the random actions
     """
     if env.num_envs != 1:
         raise ValueError(f"collect_latent_episodes needs a VecEnv with one env, got {env.num_envs}.")
+    if not isinstance(random_action_hold, int | np.integer) or random_action_hold < 0:
+        raise ValueError(f"random_action_hold must be an integer >= 0 (0: the model's policy), got {random_action_hold!r}.")
     policy = model.policy
+    rng = np.random.default_rng(seed)
+    held_action, held_steps = np.zeros(policy.action_space.shape, dtype=np.float32), random_action_hold
     records: dict[str, list] = {
         key: [] for key in ("observations", "features", "actions", "costs", "rewards", "episode_index")
     }
@@ -51,10 +66,17 @@ def collect_latent_episodes(
     while episode < n_episodes:
         action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)  # type: ignore[arg-type]
         assert state is not None
+        if random_action_hold:
+            if held_steps >= random_action_hold or start[0]:
+                held_action, held_steps = rng.uniform(-1.0, 1.0, held_action.shape).astype(np.float32), 0
+            held_steps += 1
+            # The latent filters the action taken (scaled to [-1, 1]): the next transition reads it from the state.
+            state = (state[0], state[1], held_action.reshape(1, -1).copy())
+            action = policy.unscale_action(held_action)[None]
         frame = obs[next(iter(obs))] if isinstance(obs, dict) else obs
         records["observations"].append(np.asarray(frame[0]))
         records["features"].append(np.concatenate([state[0][0], state[1][0]]))
-        records["actions"].append(policy.scale_action(np.asarray(state[2][0])))
+        records["actions"].append(np.asarray(state[2][0], dtype=np.float32))  # already in [-1, 1]
         records["costs"].append(cost)
         records["rewards"].append(reward)
         records["episode_index"].append(episode)

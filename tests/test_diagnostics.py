@@ -100,3 +100,32 @@ def test_open_loop_predictions_refuse_negative_steps(episodes_and_model) -> None
     model, episodes = episodes_and_model
     with pytest.raises(ValueError, match="steps_ahead must be >= 0"):
         open_loop_cost_predictions(model, episodes, steps_ahead=-1)
+
+
+def test_random_action_episodes_hold_and_filter_the_random_actions(episodes_and_model) -> None:
+    model, _ = episodes_and_model
+    def seeded_env() -> DummyVecEnv:
+        env = DummyVecEnv([lambda: DotEnv("vector", episode_length=12)])
+        env.seed(0)
+        return env
+
+    th.manual_seed(5)
+    episodes = collect_latent_episodes(model, seeded_env(), n_episodes=2, random_action_hold=5, seed=1)
+    for episode in range(2):
+        actions = episodes.actions[episodes.episode_index == episode]
+        for block in (actions[0:5], actions[5:10], actions[10:12]):
+            assert (block == block[0]).all()
+        assert len({float(block[0, 0]) for block in (actions[0:5], actions[5:10], actions[10:12])}) == 3
+    # The env was driven by the recorded actions (DotEnv's reward is the action's second component).
+    np.testing.assert_allclose(episodes.rewards[1:12], episodes.actions[:11, 1], atol=1e-6)
+    # The posterior filtered those actions: a hand-written loop with the same actions gives the same latents.
+    th.manual_seed(5)
+    env = seeded_env()
+    obs, state, start = env.reset(), None, np.ones(1, dtype=bool)
+    for step in range(24):
+        _, state = model.predict(obs, state=state, episode_start=start)
+        np.testing.assert_allclose(np.concatenate([state[0][0], state[1][0]]), episodes.features[step], rtol=1e-5)
+        state = (state[0], state[1], episodes.actions[step][None])
+        obs, _, start, _ = env.step(episodes.actions[step][None])
+    with pytest.raises(ValueError, match="random_action_hold must be an integer >= 0"):
+        collect_latent_episodes(model, env, n_episodes=1, random_action_hold=-1)
