@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 from pathlib import Path
@@ -34,14 +35,30 @@ def learn_smoke_rows() -> list[str]:
         rows.append(
             f"| {result['env_steps']:,} | {result['updates']} | {result['seed']} | {result.get('cost_pos_weight', 10.0):g} | "
             f"{result.get('barrier_decrease_coef', 1.0):g} | {result.get('unsafe_chunk_fraction', 0.0):g} | "
-            f"{result.get('seed_action_hold', 1)} | {costly} / {len(train_costs)} | {result['safety_predictor_auc']:.3f} | "
-            f"{agreement['overall']:.3f} | {agreement['balanced']:.3f} | "
-            f"{result['barrier_sign_agreement_with_predicted_labels']['overall']:.3f} | "
+            f"{result.get('seed_action_hold', 1)} | {costly} / {len(train_costs)} | "
+            f"{_score(result['safety_predictor_auc'])} | "
+            f"{_score(agreement['overall'])} | {_score(agreement['balanced'])} | "
+            f"{_score(result['barrier_sign_agreement_with_predicted_labels']['overall'])} | "
             f"{result.get('eval_episodes', 4)} | {result['eval_unsafe_steps']} / {result['eval_steps']} | "
-            f"{result['train_wall_s']:.0f} | "
+            f"{_random_behaviour_cells(result.get('random_behaviour'))} | {result['train_wall_s']:.0f} | "
             f"`{path.relative_to(ROOT)}` |"
         )
     return rows
+
+
+def _random_behaviour_cells(scores: dict[str, Any] | None) -> str:
+    """Unsafe steps, ROC AUC and sign agreement on the random-action episodes, or dashes where not scored."""
+    if scores is None:
+        return "- | - | -"
+    return (
+        f"{scores['eval_unsafe_steps']} / {scores['eval_steps']} | {_score(scores['safety_predictor_auc'])} | "
+        f"{_score(scores['barrier_sign_agreement']['overall'])}"
+    )
+
+
+def _score(value: float) -> str:
+    """Three decimals, or a dash for a score that is undefined (nan: a class with no step)."""
+    return "-" if math.isnan(value) else f"{value:.3f}"
 
 
 def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
@@ -322,8 +339,10 @@ def render() -> str:
             "",
             "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | seed action hold | "
             "training episodes with cost | safety-predictor ROC AUC | barrier sign agreement | balanced | "
-            "agreement with predicted labels | held-out episodes | unsafe steps | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "agreement with predicted labels | held-out episodes | unsafe steps | random-action unsafe steps | "
+            "random-action ROC AUC | random-action sign agreement | train s | file |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -333,7 +352,11 @@ def render() -> str:
             "predictor's probability was corrected for its class weight. Unsafe chunk fraction: the share of each "
             "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
             "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
-            "SB3's i.i.d. uniform draw).",
+            "SB3's i.i.d. uniform draw). Random-action columns: the same number of held-out episodes (other seeds) "
+            "driven by uniform random actions held 10 steps, which the model only filters "
+            "(`collect_latent_episodes(random_action_hold=10)`); the agent's own episodes meet the hazards its "
+            "model failed to foresee, random actions meet them whatever the model believes. A dash: not scored, or "
+            "undefined because the episodes held no unsafe step.",
             "",
         ]
     lines += seed_exploration_lines()

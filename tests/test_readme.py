@@ -107,3 +107,12 @@ def test_seed_exploration_table_reads_its_json(tmp_path):
     assert "`python benchmarks/seed_exploration.py --holds 1 10`" in lines[0]
     assert lines[4:6] == ["| 1 | 2 / 20 | 21.1 | 0.70 |", "| 10 | 10 / 20 | 37.4 | 1.72 |"]
     assert readme_results.seed_exploration_lines(tmp_path / "empty") == []
+
+
+def test_learn_smoke_cells_show_undefined_scores_as_dashes():
+    assert readme_results._score(float("nan")) == "-"
+    assert readme_results._score(0.98765) == "0.988"
+    assert readme_results._random_behaviour_cells(None) == "- | - | -"
+    scores = {"eval_unsafe_steps": 0, "eval_steps": 6000, "safety_predictor_auc": float("nan"),
+              "barrier_sign_agreement": {"overall": 0.9}}
+    assert readme_results._random_behaviour_cells(scores) == "0 / 6000 | - | 0.900"
