@@ -57,7 +57,8 @@ def collect_latent_episodes(
         raise ValueError(f"random_action_hold must be an integer >= 0 (0: the model's policy), got {random_action_hold!r}.")
     policy = model.policy
     rng = np.random.default_rng(seed)
-    held_action, held_steps = np.zeros(policy.action_space.shape, dtype=np.float32), random_action_hold
+    action_shape: tuple[int, ...] = policy.action_space.shape or (1,)
+    held_action, held_steps = np.zeros(action_shape, dtype=np.float32), random_action_hold
     records: dict[str, list] = {
         key: [] for key in ("observations", "features", "actions", "costs", "rewards", "episode_index")
     }
