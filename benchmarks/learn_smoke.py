@@ -94,6 +94,7 @@ def main() -> None:
     if args.evaluate_only:
         model = LatentBarrierAgent.load(out / "model.zip", device="cpu")
         result = json.loads((out / "learn_smoke.json").read_text())
+        result.pop("random_behaviour", None)  # rescored below, or dropped with --random-eval-hold 0
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
