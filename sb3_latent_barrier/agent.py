@@ -403,8 +403,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         if self._held_actions is None or self._held_steps is None or len(self._held_actions) != n_envs:
             self._held_actions = np.zeros((n_envs, *self.action_space.shape), dtype=np.float32)  # type: ignore[misc]
             self._held_steps = np.full(n_envs, self.seed_action_hold, dtype=np.int64)
-        starts = np.asarray(self._last_episode_starts, dtype=bool).reshape(-1)
-        redraw = (self._held_steps >= self.seed_action_hold) | (starts if len(starts) == n_envs else True)
+        redraw = (self._held_steps >= self.seed_action_hold) | np.asarray(self._last_episode_starts, dtype=bool)
         for index in np.flatnonzero(redraw):
             self._held_actions[index] = self.policy.scale_action(self.action_space.sample())
             self._held_steps[index] = 0
