@@ -147,12 +147,12 @@ class ConvEncoder(nn.Module):
             nn.Conv2d(4 * depth, 8 * depth, 4, stride=2),
             nn.ReLU(),
             nn.Flatten(),
-        )
+        ).to(memory_format=th.channels_last)
         self.output_dim = 8 * depth * conv_output_size(height) * conv_output_size(width)
 
     def forward(self, images: th.Tensor) -> th.Tensor:
         """``(N, C, H, W)`` uint8 -> ``(N, E)``."""
-        return self.net(normalize_image(images))
+        return self.net(normalize_image(images).contiguous(memory_format=th.channels_last))
 
 
 class ConvDecoder(nn.Module):
@@ -177,7 +177,7 @@ class ConvDecoder(nn.Module):
             nn.ConvTranspose2d(2 * depth, depth, 6, stride=2),
             nn.ReLU(),
             nn.ConvTranspose2d(depth, channels, 6, stride=2),
-        )
+        ).to(memory_format=th.channels_last)
 
     def forward(self, features: th.Tensor) -> th.Tensor:
         """``(N, F)`` -> ``(N, C, H, W)`` in normalised pixel units."""
@@ -188,7 +188,8 @@ class ConvDecoder(nn.Module):
         assert isinstance(first, nn.ConvTranspose2d) and first.bias is not None
         _, out_channels, kernel, _ = first.weight.shape
         spatial = th.matmul(hidden, first.weight.flatten(1)).view(-1, out_channels, kernel, kernel)
-        images = self.net[1:](spatial + first.bias.view(1, -1, 1, 1))  # (N, C, 64, 64)
+        spatial = (spatial + first.bias.view(1, -1, 1, 1)).contiguous(memory_format=th.channels_last)
+        images = self.net[1:](spatial).contiguous()  # (N, C, 64, 64)
         if images.shape[-2:] != self.image_shape[1:]:
             images = F.interpolate(images, size=self.image_shape[1:], mode="bilinear", align_corners=False)
         return images

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import torch as th
 
-from sb3_latent_barrier.world_model import ConvDecoder
+import torch.nn.functional as F
+
+from sb3_latent_barrier.world_model import ConvDecoder, ConvEncoder, normalize_image
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "update_throughput.py"
 
@@ -101,6 +103,48 @@ def test_decoder_first_layer_as_matmul_is_the_transposed_convolution():
     (plain_grad,) = th.autograd.grad(plain.square().sum(), features)
     th.testing.assert_close(fast, plain)
     th.testing.assert_close(fast_grad, plain_grad)
+
+
+def _plain_encoder(encoder: ConvEncoder, images: th.Tensor) -> th.Tensor:
+    hidden = normalize_image(images)
+    for conv in encoder.net[::2][:4]:
+        hidden = F.relu(F.conv2d(hidden, conv.weight.contiguous(), conv.bias, stride=2))
+    return hidden.flatten(1)
+
+
+def _plain_decoder(decoder: ConvDecoder, features: th.Tensor) -> th.Tensor:
+    hidden = decoder.input_layer(features).view(features.shape[0], -1, 1, 1)
+    layers = decoder.net[::2]
+    for index, deconv in enumerate(layers):
+        hidden = F.conv_transpose2d(hidden, deconv.weight.contiguous(), deconv.bias, stride=2)
+        hidden = F.relu(hidden) if index < len(layers) - 1 else hidden
+    return hidden
+
+
+def test_channels_last_convolutions_compute_the_plain_nchw_ones():
+    """Encoder and decoder keep their convolutions channels-last for speed: the same values and gradients as
+    plain NCHW convolutions, outputs in the usual NCHW order, and state dicts interchangeable with NCHW ones."""
+    th.manual_seed(0)
+    encoder, decoder = ConvEncoder((3, 64, 64), depth=4), ConvDecoder(40, (3, 64, 64), depth=4)
+    assert all(conv.weight.is_contiguous(memory_format=th.channels_last) for conv in encoder.net[::2][:4])
+    images = th.randint(0, 256, (3, 3, 64, 64), dtype=th.uint8)
+    features = th.randn(3, 40)
+    for module, output, plain in (
+        (encoder, encoder(images), _plain_encoder(encoder, images)),
+        (decoder, decoder(features), _plain_decoder(decoder, features)),
+    ):
+        assert output.is_contiguous()
+        th.testing.assert_close(output, plain)
+        grads = th.autograd.grad(output.square().sum(), list(module.parameters()))
+        plain_grads = th.autograd.grad(plain.square().sum(), list(module.parameters()))
+        for grad, plain_grad in zip(grads, plain_grads, strict=True):
+            th.testing.assert_close(grad, plain_grad)
+    # A state dict of NCHW tensors (as saved before) loads into the channels-last modules unchanged.
+    nchw = {key: value.contiguous() for key, value in encoder.state_dict().items()}
+    fresh = ConvEncoder((3, 64, 64), depth=4)
+    fresh.load_state_dict(nchw)
+    th.testing.assert_close(fresh(images), encoder(images), rtol=0, atol=0)
+    assert fresh.net[0].weight.is_contiguous(memory_format=th.channels_last)
 
 
 def test_decoder_speed_benchmark_writes_its_json(tmp_path):
