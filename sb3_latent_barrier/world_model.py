@@ -121,6 +121,16 @@ def normalize_image(images: th.Tensor) -> th.Tensor:
     return images.float() / 255.0 - 0.5
 
 
+def to_channels_last(module: nn.Module) -> None:
+    """Store the 4-d (convolution) weights of ``module`` channels-last, the layout oneDNN convolves fastest.
+
+    Values are unchanged, and ``load_state_dict`` copies NCHW tensors into these weights keeping their layout.
+    """
+    for parameter in module.parameters():
+        if parameter.dim() == 4:
+            parameter.data = parameter.data.contiguous(memory_format=th.channels_last)
+
+
 class ConvEncoder(nn.Module):
     """Four 4x4 stride-2 convolutions (depth 1, 2, 4, 8 x ``depth``), as in PlaNet / Dreamer.
 
@@ -147,7 +157,8 @@ class ConvEncoder(nn.Module):
             nn.Conv2d(4 * depth, 8 * depth, 4, stride=2),
             nn.ReLU(),
             nn.Flatten(),
-        ).to(memory_format=th.channels_last)
+        )
+        to_channels_last(self.net)
         self.output_dim = 8 * depth * conv_output_size(height) * conv_output_size(width)
 
     def forward(self, images: th.Tensor) -> th.Tensor:
@@ -177,7 +188,8 @@ class ConvDecoder(nn.Module):
             nn.ConvTranspose2d(2 * depth, depth, 6, stride=2),
             nn.ReLU(),
             nn.ConvTranspose2d(depth, channels, 6, stride=2),
-        ).to(memory_format=th.channels_last)
+        )
+        to_channels_last(self.net)
 
     def forward(self, features: th.Tensor) -> th.Tensor:
         """``(N, F)`` -> ``(N, C, H, W)`` in normalised pixel units."""
