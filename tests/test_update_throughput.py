@@ -2,6 +2,7 @@
 
 import json
 import math
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -158,3 +159,41 @@ def test_decoder_speed_benchmark_writes_its_json(tmp_path):
     medians = {name: sorted(values)[0] / 2 + sorted(values)[1] / 2 for name, values in results["layer"].items()}
     assert math.isclose(results["layer_speedup"], medians["transposed_conv"] / medians["matmul"])
     assert "update" not in results
+
+
+def test_conv_layout_speed_benchmark_writes_its_json(tmp_path):
+    """benchmarks/conv_layout_speed.py on the layers alone (schema and arithmetic, not speed)."""
+    sys.path.insert(0, str(BENCHMARK.parent))
+    import conv_layout_speed
+
+    out = tmp_path / "conv_layout_speed.json"
+    results = conv_layout_speed.main(["--frames", "2", "--repeats", "2", "--skip-update", "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    assert list(results["layers"]) == ["encoder1", "encoder2", "encoder3", "encoder4", "decoder2", "decoder3", "decoder4"]
+    # encoder1 at 2 frames: a 3 -> 32 channel 4 x 4 convolution onto 31 x 31, forward and weight gradient only
+    assert math.isclose(results["layers"]["encoder1"]["gflop_forward_backward"], 2 * 2 * 2 * 31 * 31 * 32 * 3 * 16 / 1e9)
+    for row in results["layers"].values():
+        medians = {layout: statistics.median(row["seconds"][layout]) for layout in ("nchw", "channels_last")}
+        assert all(len(values) == 2 for values in row["seconds"].values())
+        assert math.isclose(row["speedup"], medians["nchw"] / medians["channels_last"])
+        for layout, seconds in medians.items():
+            assert math.isclose(row["gflops"][layout], row["gflop_forward_backward"] / seconds)
+    assert "update" not in results and results["peak_bf16_matmul_gflops"] > 0
+
+
+def test_conv_layout_switch_computes_the_same_and_restores_channels_last():
+    sys.path.insert(0, str(BENCHMARK.parent))
+    from conv_layout_speed import nchw_layout
+
+    th.manual_seed(0)
+    encoder, decoder = ConvEncoder((3, 64, 64), depth=4), ConvDecoder(40, (3, 64, 64), depth=4)
+    images, features = th.randint(0, 256, (2, 3, 64, 64), dtype=th.uint8), th.randn(2, 40)
+    fast = encoder(images), decoder(features)
+    with nchw_layout([encoder, decoder]):
+        weight = encoder.net[0].weight
+        assert weight.is_contiguous() and not weight.is_contiguous(memory_format=th.channels_last)
+        plain = encoder(images), decoder(features)
+    for fast_output, plain_output in zip(fast, plain, strict=True):
+        th.testing.assert_close(fast_output, plain_output)
+    assert encoder.net[0].weight.is_contiguous(memory_format=th.channels_last)
+    assert decoder.net[2].weight.is_contiguous(memory_format=th.channels_last)
