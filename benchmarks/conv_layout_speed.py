@@ -70,12 +70,14 @@ def nchw_layout(modules: list[nn.Module]) -> Iterator[None]:
     forwards = ConvEncoder.forward, ConvDecoder.forward
     ConvEncoder.forward, ConvDecoder.forward = _nchw_encoder_forward, _nchw_decoder_forward  # type: ignore[method-assign]
     for module in modules:
+        module.zero_grad(set_to_none=True)
         _set_layout(module, "nchw")
     try:
         yield
     finally:
         ConvEncoder.forward, ConvDecoder.forward = forwards  # type: ignore[method-assign]
         for module in modules:
+            module.zero_grad(set_to_none=True)
             _set_layout(module, "channels_last")
 
 
@@ -106,6 +108,7 @@ def time_layers(frames: int, repeats: int) -> dict[str, dict]:
 
         def step(layout: str, conv: nn.Module = conv, inputs: dict = inputs) -> None:
             _set_layout(conv, layout)
+            conv.zero_grad(set_to_none=True)  # a gradient of the other layout would be accumulated into
             with th.autocast("cpu", dtype=th.bfloat16):
                 output = conv(inputs[layout])
             output.backward(th.ones_like(output))
