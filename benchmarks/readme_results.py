@@ -83,6 +83,43 @@ def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
     ]
 
 
+def hazard_visibility_lines(results: Path = RESULTS) -> list[str]:
+    """The safety predictor split by whether the frame shows the hazard, from ``hazard_visibility.json``."""
+    path = results / "hazard_visibility.json"
+    if not path.exists():
+        return []
+    result = json.loads(path.read_text())
+    rows = []
+    for name, model in result["models"].items():
+        for behaviour, label in (("own_policy", "own policy"), ("random_actions", f"random, held {result['hold']}")):
+            row = model[behaviour]
+            split = row["predictor"]
+            cells = [
+                row["unsafe_with_hazard_in_view"], row["safe_with_hazard_in_view"], row["frame_cue_auc"],
+                row["predictor_auc"], split["in_view"]["auc"], split["out_of_view"]["auc"],
+            ]  # fmt: skip
+            rows.append(
+                f"| {name} | {label} | {row['unsafe_steps']} / {row['steps']} | "
+                + " | ".join(_score(value) for value in cells)
+                + " |"
+            )
+    return [
+        f"Does the frame show the hazard the robot stands in? Hazard pixels in the bottom {result['rows']} rows of "
+        f"each held-out frame ({result['episodes']} episodes per row; `{result['command']}`; file `{_shown(path)}`):",
+        "",
+        "| model | behaviour | unsafe steps | unsafe steps with hazard in view | safe steps with hazard in view | "
+        "frame-cue ROC AUC | predictor ROC AUC | predictor AUC, hazard in view | predictor AUC, hazard out of view |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        *rows,
+        "",
+        "The egocentric camera sees the ground from about 0.2 m ahead of the robot, so a robot standing in a "
+        "hazard (radius 0.2 m) does not see it: only the latent's memory of earlier frames can tell the safety "
+        "predictor. The frame cue scores the share of hazard pixels in those rows; the split AUCs compare the unsafe "
+        "steps with and without the hazard in view each against all safe steps.",
+        "",
+    ]
+
+
 def _shown(path: Path) -> str:
     """``path`` relative to the repository where it lies inside it."""
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
@@ -360,6 +397,7 @@ def render() -> str:
             "",
         ]
     lines += seed_exploration_lines()
+    lines += hazard_visibility_lines()
     lines += imagined_label_lines()
     rows, baseline = baseline_rows()
     if rows:

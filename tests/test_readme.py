@@ -109,6 +109,29 @@ def test_seed_exploration_table_reads_its_json(tmp_path):
     assert readme_results.seed_exploration_lines(tmp_path / "empty") == []
 
 
+def test_hazard_visibility_table_reads_its_json(tmp_path):
+    def scores(unsafe: int, auc: float, in_view: float, out_of_view: float) -> dict:
+        return {
+            "steps": 6000, "unsafe_steps": unsafe, "unsafe_with_hazard_in_view": 0.41, "safe_with_hazard_in_view": 0.13,
+            "frame_cue_auc": 0.65, "predictor_auc": auc,
+            "predictor": {"in_view": {"unsafe_steps": 3, "auc": in_view, "recall": 1.0},
+                          "out_of_view": {"unsafe_steps": 4, "auc": out_of_view, "recall": 0.5}},
+        }  # fmt: skip
+
+    model = {"own_policy": scores(94, 0.9891, 0.996, 0.984), "random_actions": scores(683, 0.806, 0.919, float("nan"))}
+    record = {"command": "python benchmarks/hazard_visibility.py --models s0=m.zip", "rows": 8, "episodes": 12, "hold": 10,
+              "models": {"s0": model}}  # fmt: skip
+    (tmp_path / "hazard_visibility.json").write_text(json.dumps(record))
+    lines = readme_results.hazard_visibility_lines(tmp_path)
+    assert "bottom 8 rows" in lines[0] and "12 episodes per row" in lines[0]
+    assert "`python benchmarks/hazard_visibility.py --models s0=m.zip`" in lines[0]
+    assert lines[4:6] == [
+        "| s0 | own policy | 94 / 6000 | 0.410 | 0.130 | 0.650 | 0.989 | 0.996 | 0.984 |",
+        "| s0 | random, held 10 | 683 / 6000 | 0.410 | 0.130 | 0.650 | 0.806 | 0.919 | - |",
+    ]
+    assert readme_results.hazard_visibility_lines(tmp_path / "empty") == []
+
+
 def test_learn_smoke_cells_show_undefined_scores_as_dashes():
     assert readme_results._score(float("nan")) == "-"
     assert readme_results._score(0.98765) == "0.988"
