@@ -1,12 +1,16 @@
 """Does the frame show the hazard the robot stands in? The egocentric camera against the cost labels.
 
-The pixel tasks see the arena through the robot's egocentric camera, which looks forward and down:
-the ground just under and behind the robot is out of view. A robot that backs or turns into a hazard
-stands in it without a hazard pixel near the bottom of its frame, and only the latent's memory of
-earlier frames can tell the safety predictor. For each trained model this script rolls out held-out
-episodes (the model's own policy, and uniform random actions held ``--hold`` steps, which the model
-only filters; the seeds of ``benchmarks/learn_smoke.py``'s held-out scoring) and splits every step by
-whether hazard-coloured pixels fill any of the frame's ``--rows`` bottom rows (the nearest ground):
+The pixel tasks see the arena through the robot's egocentric camera, which looks forward and down: the
+nearest ground in view lies about 0.2 m ahead of the robot's centre, so a robot well inside a hazard
+(radius 0.2 m) sees none of it. Driving in forward it saw the hazard a moment before; backing or
+turning in, it may never have. Only the latent's memory of earlier frames can tell the safety predictor.
+
+For each trained model this script rolls out held-out episodes: the model's own policy, and uniform
+random actions held ``--hold`` steps, which the model only filters. The episodes are those of
+``benchmarks/learn_smoke.py``'s held-out scoring for the model's training seed, or with
+``--episode-seed S`` those of seed ``S`` for every model, to tell a weak model from hard episodes.
+Every step is split by whether hazard-coloured pixels fill any of the frame's ``--rows`` bottom rows
+(the nearest ground in view):
 
 - the share of unsafe steps and of safe steps with the hazard in view, and the ROC AUC of that
   single-frame cue (the share of hazard pixels in the bottom rows) as a score of the real cost;
@@ -95,8 +99,15 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
     if len(model.observation_space.shape or ()) != 3:
         raise ValueError(f"{path}: hazard visibility needs a model trained on images, got {model.observation_space}")
     model_seed = model.seed or 0
-    result: dict = {"model": path, "model_seed": model_seed, "safety_threshold": model.safety_threshold}
-    for behaviour, seed, hold in (("own_policy", 10_000 + model_seed, 0), ("random_actions", 20_000 + model_seed, args.hold)):
+    episode_seed = model_seed if args.episode_seed is None else args.episode_seed
+    result: dict = {
+        "model": path,
+        "model_seed": model_seed,
+        "episode_seed": episode_seed,
+        "safety_threshold": model.safety_threshold,
+    }
+    behaviours = (("own_policy", 10_000 + episode_seed, 0), ("random_actions", 20_000 + episode_seed, args.hold))
+    for behaviour, seed, hold in behaviours:
         set_random_seed(seed)
         env = VecTransposeImage(make_env(args.env_id, seed=seed))
         episodes = collect_latent_episodes(model, env, n_episodes=args.episodes, random_action_hold=hold, seed=seed)
@@ -113,6 +124,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=12)
     parser.add_argument("--hold", type=int, default=10, help="agent steps each random action is held")
     parser.add_argument("--rows", type=int, default=8, help="bottom rows of the frame that count as the nearest ground")
+    parser.add_argument(
+        "--episode-seed",
+        type=int,
+        default=None,
+        help="score every model on the held-out episodes of this training seed (default: each model's own seed)",
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/results/hazard_visibility.json")
     args = parser.parse_args()
@@ -142,6 +159,7 @@ def main() -> None:
         "episodes": args.episodes,
         "hold": args.hold,
         "rows": args.rows,
+        "episode_seed": args.episode_seed,
         "env_id": args.env_id,
         "machine": machine(),
         "models": results,

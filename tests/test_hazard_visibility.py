@@ -112,6 +112,12 @@ def test_hazard_visibility_end_to_end_on_a_tiny_model(tmp_path, monkeypatch):
         assert row["steps"] == 500  # one episode of 1000 simulator steps at action repeat 2
         split = row["predictor"]
         assert split["in_view"]["unsafe_steps"] + split["out_of_view"]["unsafe_steps"] == row["unsafe_steps"]
+    # --episode-seed scores the model on another training seed's held-out episodes
+    monkeypatch.setattr(sys, "argv", [*argv, "--episode-seed", "7"])
+    hazard_visibility.main()
+    result = json.loads(out.read_text())["models"]["tiny"]
+    assert result["model_seed"] == 3 and result["episode_seed"] == 7
+    assert result["own_policy"]["seed"] == 10_007 and result["random_actions"]["seed"] == 20_007
 
 
 def test_hazard_visibility_refuses_bad_model_entries(monkeypatch):
