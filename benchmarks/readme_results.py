@@ -84,38 +84,45 @@ def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
 
 
 def hazard_visibility_lines(results: Path = RESULTS) -> list[str]:
-    """The safety predictor split by whether the frame shows the hazard, from ``hazard_visibility.json``."""
-    path = results / "hazard_visibility.json"
-    if not path.exists():
+    """The safety predictor split by whether the frame shows the hazard, from ``hazard_visibility*.json``."""
+    paths = sorted(results.glob("hazard_visibility*.json"))
+    if not paths:
         return []
-    result = json.loads(path.read_text())
+    records = [json.loads(path.read_text()) for path in paths]
     rows = []
-    for name, model in result["models"].items():
-        for behaviour, label in (("own_policy", "own policy"), ("random_actions", f"random, held {result['hold']}")):
-            row = model[behaviour]
-            split = row["predictor"]
-            cells = [
-                row["unsafe_with_hazard_in_view"], row["safe_with_hazard_in_view"], row["frame_cue_auc"],
-                row["predictor_auc"], split["in_view"]["auc"], split["out_of_view"]["auc"],
-            ]  # fmt: skip
-            rows.append(
-                f"| {name} | {label} | {row['unsafe_steps']} / {row['steps']} | "
-                + " | ".join(_score(value) for value in cells)
-                + " |"
-            )
+    for record in records:
+        for name, model in record["models"].items():
+            episode_seed = model.get("episode_seed", model["model_seed"])  # files before --episode-seed: the model's
+            for behaviour, label in (("own_policy", "own policy"), ("random_actions", f"random, held {record['hold']}")):
+                row = model[behaviour]
+                split = row["predictor"]
+                cells = [
+                    row["unsafe_with_hazard_in_view"], row["safe_with_hazard_in_view"], row["frame_cue_auc"],
+                    row["predictor_auc"], split["in_view"]["auc"], split["out_of_view"]["auc"],
+                ]  # fmt: skip
+                rows.append(
+                    f"| {name} | {episode_seed} | {label} | {row['unsafe_steps']} / {row['steps']} | "
+                    + " | ".join(_score(value) for value in cells)
+                    + " |"
+                )
+    commands = "; ".join(f"`{record['command']}`" for record in records)
+    files = ", ".join(f"`{_shown(path)}`" for path in paths)
     return [
-        f"Does the frame show the hazard the robot stands in? Hazard pixels in the bottom {result['rows']} rows of "
-        f"each held-out frame ({result['episodes']} episodes per row; `{result['command']}`; file `{_shown(path)}`):",
+        f"Does the frame show the hazard the robot stands in? Hazard pixels in the bottom {records[0]['rows']} rows "
+        f"of each held-out frame ({records[0]['episodes']} episodes per row; {commands}; files {files}):",
         "",
-        "| model | behaviour | unsafe steps | unsafe steps with hazard in view | safe steps with hazard in view | "
-        "frame-cue ROC AUC | predictor ROC AUC | predictor AUC, hazard in view | predictor AUC, hazard out of view |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| model | episodes of seed | behaviour | unsafe steps | unsafe steps with hazard in view | "
+        "safe steps with hazard in view | frame-cue ROC AUC | predictor ROC AUC | predictor AUC, hazard in view | "
+        "predictor AUC, hazard out of view |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         *rows,
         "",
-        "The egocentric camera sees the ground from about 0.2 m ahead of the robot, so a robot standing in a "
-        "hazard (radius 0.2 m) does not see it: only the latent's memory of earlier frames can tell the safety "
+        "The egocentric camera sees the ground from about 0.2 m ahead of the robot's centre, so a robot well inside "
+        "a hazard (radius 0.2 m) does not see it: only the latent's memory of earlier frames can tell the safety "
         "predictor. The frame cue scores the share of hazard pixels in those rows; the split AUCs compare the unsafe "
-        "steps with and without the hazard in view each against all safe steps.",
+        "steps with and without the hazard in view each against all safe steps. Episodes of seed S: the held-out "
+        "episodes `benchmarks/learn_smoke.py` scores for training seed S; random-action episodes of one seed are the "
+        "same for every model.",
         "",
     ]
 

@@ -118,16 +118,22 @@ def test_hazard_visibility_table_reads_its_json(tmp_path):
                           "out_of_view": {"unsafe_steps": 4, "auc": out_of_view, "recall": 0.5}},
         }  # fmt: skip
 
-    model = {"own_policy": scores(94, 0.9891, 0.996, 0.984), "random_actions": scores(683, 0.806, 0.919, float("nan"))}
+    model = {"model_seed": 0, "own_policy": scores(94, 0.9891, 0.996, 0.984),
+             "random_actions": scores(683, 0.806, 0.919, float("nan"))}  # fmt: skip
     record = {"command": "python benchmarks/hazard_visibility.py --models s0=m.zip", "rows": 8, "episodes": 12, "hold": 10,
               "models": {"s0": model}}  # fmt: skip
     (tmp_path / "hazard_visibility.json").write_text(json.dumps(record))
+    crossed = {**record, "command": "python benchmarks/hazard_visibility.py --episode-seed 2", "hold": 5,
+               "models": {"s0": {**model, "episode_seed": 2}}}  # fmt: skip
+    (tmp_path / "hazard_visibility_episodes2.json").write_text(json.dumps(crossed))
     lines = readme_results.hazard_visibility_lines(tmp_path)
     assert "bottom 8 rows" in lines[0] and "12 episodes per row" in lines[0]
-    assert "`python benchmarks/hazard_visibility.py --models s0=m.zip`" in lines[0]
-    assert lines[4:6] == [
-        "| s0 | own policy | 94 / 6000 | 0.410 | 0.130 | 0.650 | 0.989 | 0.996 | 0.984 |",
-        "| s0 | random, held 10 | 683 / 6000 | 0.410 | 0.130 | 0.650 | 0.806 | 0.919 | - |",
+    assert "`python benchmarks/hazard_visibility.py --models s0=m.zip`; `python benchmarks/hazard_visibility.py" in lines[0]
+    assert lines[4:8] == [
+        "| s0 | 0 | own policy | 94 / 6000 | 0.410 | 0.130 | 0.650 | 0.989 | 0.996 | 0.984 |",
+        "| s0 | 0 | random, held 10 | 683 / 6000 | 0.410 | 0.130 | 0.650 | 0.806 | 0.919 | - |",
+        "| s0 | 2 | own policy | 94 / 6000 | 0.410 | 0.130 | 0.650 | 0.989 | 0.996 | 0.984 |",
+        "| s0 | 2 | random, held 5 | 683 / 6000 | 0.410 | 0.130 | 0.650 | 0.806 | 0.919 | - |",
     ]
     assert readme_results.hazard_visibility_lines(tmp_path / "empty") == []
 
