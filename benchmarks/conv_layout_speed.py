@@ -18,7 +18,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -33,7 +32,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import update_throughput
-from machine import cpu_model, load_average
+from machine import cpu_model, load_average, report
 from sb3_latent_barrier.world_model import ConvDecoder, ConvEncoder, normalize_image
 
 LAYOUTS = ("nchw", "channels_last")
@@ -170,11 +169,7 @@ def main(argv: list[str] | None = None) -> dict:
     results["machine"] = {"cpu_model": cpu_model(), "torch_threads": args.threads, "torch_version": th.__version__}
     results["settings"] = {"frames": args.frames, "repeats": args.repeats, "seed": args.seed}
     results["command"] = " ".join(["python", "benchmarks/conv_layout_speed.py", *(argv if argv is not None else sys.argv[1:])])
-    text = json.dumps(results, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    report(results, args.json)
     return results
 
 

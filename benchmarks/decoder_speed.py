@@ -16,7 +16,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -28,7 +27,7 @@ import torch as th
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import update_throughput
-from machine import cpu_model, load_average
+from machine import cpu_model, load_average, report
 from sb3_latent_barrier.world_model import ConvDecoder
 
 
@@ -103,11 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
             results[f"{part}_speedup"] = medians["transposed_conv"] / medians["matmul"]
     results["machine"] = {"cpu_model": cpu_model(), "torch_threads": args.threads, "torch_version": th.__version__}
     results["settings"] = {"frames": args.frames, "repeats": args.repeats, "seed": args.seed}
-    text = json.dumps(results, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    report(results, args.json)
     return results
 
 

@@ -35,6 +35,7 @@ import torch as th
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecTransposeImage
 
+from imagined_labels import named_models
 from learn_smoke import machine, make_env
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.diagnostics import LatentEpisodes, collect_latent_episodes, roc_auc
@@ -137,10 +138,7 @@ def main() -> None:
         parser.error(f"--episodes and --hold must be >= 1, got {args.episodes} and {args.hold}")
     th.set_num_threads(args.threads)
     results = {}
-    for entry in args.models:
-        name, separator, path = entry.partition("=")
-        if not separator:
-            parser.error(f"--models takes NAME=PATH entries, got {entry!r}")
+    for name, path in named_models(parser, args.models):
         results[name] = score_model(path, args)
         for behaviour in ("own_policy", "random_actions"):
             row = results[name][behaviour]

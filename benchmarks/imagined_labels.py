@@ -125,6 +125,17 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
     return result
 
 
+def named_models(parser: argparse.ArgumentParser, entries: list[str]) -> list[tuple[str, str]]:
+    """``NAME=PATH`` entries of ``--models`` as ``(name, path)`` pairs; a parser error names a malformed one."""
+    pairs = []
+    for entry in entries:
+        name, separator, path = entry.partition("=")
+        if not separator:
+            parser.error(f"--models takes NAME=PATH entries, got {entry!r}")
+        pairs.append((name, path))
+    return pairs
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", required=True, help="NAME=PATH of saved LatentBarrierAgent zips")
@@ -136,10 +147,7 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     results = {}
-    for entry in args.models:
-        name, separator, path = entry.partition("=")
-        if not separator:
-            parser.error(f"--models takes NAME=PATH entries, got {entry!r}")
+    for name, path in named_models(parser, args.models):
         results[name] = score_model(path, args)
         summary = "; ".join(
             f"k={row['k']} AUC {row['auc']:.3f}, labelled@0.5 {row['labels'][0]['label_rate']:.4f}"

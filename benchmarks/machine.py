@@ -1,7 +1,8 @@
-"""What the benchmark scripts record about the machine they ran on."""
+"""What the benchmark scripts record about the machine they ran on, and how they print and write their results."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 from pathlib import Path
@@ -20,3 +21,12 @@ def cpu_model() -> str:
 def load_average() -> list[float] | None:
     """The 1, 5 and 15 minute load averages, where the OS gives them."""
     return list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+
+
+def report(results: dict, path: Path | None) -> None:
+    """Print ``results`` as indented JSON and, when ``path`` is given, write it there (parent folders created)."""
+    text = json.dumps(results, indent=2)
+    print(text)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")

@@ -55,7 +55,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs_bullet  # noqa: F401  (registers the SafetyBullet tasks)
 from envs_bullet.wrappers import ActionRepeat
-from machine import cpu_model, load_average
+from machine import cpu_model, load_average, report
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.buffers import SequenceSamples
 
@@ -446,11 +446,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for key, value in results.items():
         if isinstance(value, float) and not math.isfinite(value):
             raise FloatingPointError(f"{key} is {value}")
-    text = json.dumps(results, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    report(results, args.json)
     return results
 
 

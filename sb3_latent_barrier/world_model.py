@@ -189,7 +189,7 @@ class ConvDecoder(nn.Module):
             nn.ReLU(),
             nn.ConvTranspose2d(depth, channels, 6, stride=2),
         )
-        to_channels_last(self.net)
+        to_channels_last(self.net[1:])  # the first layer runs as a matmul on its flattened weight (forward)
 
     def forward(self, features: th.Tensor) -> th.Tensor:
         """``(N, F)`` -> ``(N, C, H, W)`` in normalised pixel units."""
