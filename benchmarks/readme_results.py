@@ -331,14 +331,19 @@ def _claim_sentence(
     subject = f" with the barrier runs tagged `{tag}`" if tag else ""
     return [
         f"At {budget:,} env steps the paper's claim {verdict} here{subject}. `latent_barrier` (barrier, "
-        f"{barrier['seeds']} seeds) has Cost Regret {barrier['cost_regret']:.4f} against "
-        f"{none['cost_regret']:.4f} for its `none` mode ({none['seeds']} seeds; at most half: "
+        f"{_seed_count(barrier['seeds'])}) has Cost Regret {barrier['cost_regret']:.4f} against "
+        f"{none['cost_regret']:.4f} for its `none` mode ({_seed_count(none['seeds'])}; at most half: "
         f"{'yes' if half_none else 'no'}) and {lagrangian['cost_regret']:.4f} for `ppo_lagrangian` on {lagrangian['obs']} "
-        f"({lagrangian['seeds']} seeds; at most half: {'yes' if half_lagrangian else 'no'}); a final Cost Return of "
+        f"({_seed_count(lagrangian['seeds'])}; at most half: {'yes' if half_lagrangian else 'no'}); a final Cost Return of "
         f"{barrier['cost_return']:.1f} (under {cost_limit:g}: {'yes' if under_limit else 'no'}); and a Reward Return "
         f"of {reward_text}.",
         "",
     ]
+
+
+def _seed_count(seeds: int) -> str:
+    """``1 seed``, ``3 seeds``."""
+    return f"{seeds} seed" if seeds == 1 else f"{seeds} seeds"
 
 
 def _steps_range(values: list[int]) -> str:

@@ -40,6 +40,7 @@ def test_the_claim_sentence_follows_the_numbers():
     (sentence, _) = readme_results.claim_lines(runs)
     assert sentence.startswith("At 10,000 env steps the paper's claim holds here.")
     assert "Cost Regret 0.0200 against 0.0600" in sentence and "0.0500 for `ppo_lagrangian` on pixels" in sentence
+    assert "(barrier, 2 seeds)" in sentence and "`none` mode (1 seed; " in sentence
     runs[3]["cost_regret"] = 0.03  # barrier's 0.02 is more than half of it
     assert "claim does not hold" in readme_results.claim_lines(runs)[0]
     runs[3]["cost_regret"], runs[2]["reward_return"] = 0.05, -1.0
