@@ -134,8 +134,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/results/hazard_visibility.json")
     args = parser.parse_args()
-    if args.episodes < 1 or args.hold < 1:
-        parser.error(f"--episodes and --hold must be >= 1, got {args.episodes} and {args.hold}")
+    if min(args.episodes, args.hold, args.rows) < 1:
+        parser.error(f"--episodes, --hold and --rows must be >= 1, got {args.episodes}, {args.hold} and {args.rows}")
     th.set_num_threads(args.threads)
     results = {}
     for name, path in named_models(parser, args.models):

@@ -120,7 +120,12 @@ def test_hazard_visibility_end_to_end_on_a_tiny_model(tmp_path, monkeypatch):
     assert result["own_policy"]["seed"] == 10_007 and result["random_actions"]["seed"] == 20_007
 
 
-def test_hazard_visibility_refuses_bad_model_entries(monkeypatch):
-    monkeypatch.setattr(sys, "argv", ["hazard_visibility.py", "--models", "no-separator"])
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [(["--models", "no-separator"], "NAME=PATH"), (["--models", "a=b.zip", "--rows", "0"], "--rows must be >= 1")],
+)
+def test_hazard_visibility_refuses_bad_arguments(monkeypatch, capsys, argv, message):
+    monkeypatch.setattr(sys, "argv", ["hazard_visibility.py", *argv])
     with pytest.raises(SystemExit):
         hazard_visibility.main()
+    assert message in capsys.readouterr().err
