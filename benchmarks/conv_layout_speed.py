@@ -63,10 +63,18 @@ def _nchw_decoder_forward(self: ConvDecoder, features: th.Tensor) -> th.Tensor:
     return self.net[1:](spatial + first.bias.view(1, -1, 1, 1))
 
 
+def _memory_format(tensor: th.Tensor) -> th.memory_format:
+    """The layout ``tensor`` is stored in: channels-last where it is that and not plainly contiguous."""
+    if not tensor.is_contiguous() and tensor.is_contiguous(memory_format=th.channels_last):
+        return th.channels_last
+    return th.contiguous_format
+
+
 @contextmanager
 def nchw_layout(modules: list[nn.Module]) -> Iterator[None]:
-    """Run the encoder and decoder in plain NCHW layout inside the block; channels-last again after it."""
+    """Run the encoder and decoder in plain NCHW layout inside the block; every weight's own layout again after it."""
     forwards = ConvEncoder.forward, ConvDecoder.forward
+    layouts = [(parameter, _memory_format(parameter)) for module in modules for parameter in module.parameters()]
     ConvEncoder.forward, ConvDecoder.forward = _nchw_encoder_forward, _nchw_decoder_forward  # type: ignore[method-assign]
     for module in modules:
         module.zero_grad(set_to_none=True)
@@ -77,7 +85,8 @@ def nchw_layout(modules: list[nn.Module]) -> Iterator[None]:
         ConvEncoder.forward, ConvDecoder.forward = forwards  # type: ignore[method-assign]
         for module in modules:
             module.zero_grad(set_to_none=True)
-            _set_layout(module, "channels_last")
+        for parameter, memory_format in layouts:
+            parameter.data = parameter.data.contiguous(memory_format=memory_format)
 
 
 def reference_layers(depth: int = 32) -> list[tuple[str, nn.Module, tuple[int, int, int]]]:

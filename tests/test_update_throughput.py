@@ -197,3 +197,4 @@ def test_conv_layout_switch_computes_the_same_and_restores_channels_last():
         th.testing.assert_close(fast_output, plain_output)
     assert encoder.net[0].weight.is_contiguous(memory_format=th.channels_last)
     assert decoder.net[2].weight.is_contiguous(memory_format=th.channels_last)
+    assert decoder.net[0].weight.is_contiguous()  # the matmul layer keeps its plain layout
