@@ -17,7 +17,7 @@ import io
 import pathlib
 import pickle
 import zipfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -141,6 +141,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         is not finite, instead of stopping with an error naming the loss terms
     :param precision: ``"bf16"`` autocast with fp32 master weights, ``"fp32"``, or ``"auto"`` (bf16 where the
         hardware has fast bf16: AMX / AVX-512 CPUs and CUDA)
+    :param torch_compile: compile the RSSM step and the MLP heads with ``torch.compile`` (inductor, fixed shapes;
+        on CPU it needs a C++ compiler) for the updates; acting stays eager. It costs a compile of about a minute
+        on the first updates and a few more seconds per new batch shape; ``benchmarks/compile_speed.py`` measures
+        what it saves per update (``benchmarks/results/compile_speed.json``)
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
     :param replay_buffer_class: defaults to :class:`~sb3_latent_barrier.buffers.SequenceReplayBuffer`
     :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor), e.g.
@@ -200,6 +204,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         max_grad_norm: float = 100.0,
         skip_nonfinite_updates: bool = False,
         precision: str = "auto",
+        torch_compile: bool = False,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -278,6 +283,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.skip_nonfinite_updates = skip_nonfinite_updates
         self.skipped_updates = 0
         self.precision = precision
+        self.torch_compile = bool(torch_compile)
+        # (owner, attribute, compiled callable) installed during updates when torch_compile; built at the first one.
+        self._compiled_functions: list[tuple[th.nn.Module, str, Any]] | None = None
         self.cost_tracker = CostTracker(max_episodes=stats_window_size)
         self._latent_state: LatentState | None = None
         # Steps and episodes collected since the last update: a resumed run finishes the interrupted rollout.
@@ -339,6 +347,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         }
         super()._setup_model()
         self.use_bf16 = self.precision == "bf16" or (self.precision == "auto" and bf16_supported(self.device))
+        self._compiled_functions = None  # compiled for the policy just built, at its first update
         self._cost_budget = discounted_cost_budget(self.cost_limit, self.episode_length, self.gamma)
 
     @staticmethod
@@ -358,6 +367,26 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         return th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.use_bf16)
+
+    @contextlib.contextmanager
+    def _compiled_update(self) -> Iterator[None]:
+        """With ``torch_compile``, the policy's :meth:`~LatentBarrierPolicy.compile_targets` run compiled inside this
+        block. They are installed as instance attributes only here, so acting, copies and saves see plain modules."""
+        if not self.torch_compile:
+            yield
+            return
+        if self._compiled_functions is None:
+            self._compiled_functions = [
+                (owner, name, th.compile(getattr(owner, name), dynamic=False))
+                for owner, name in self.policy.compile_targets()
+            ]
+        for owner, name, function in self._compiled_functions:
+            setattr(owner, name, function)
+        try:
+            yield
+        finally:
+            for owner, name, _ in self._compiled_functions:
+                delattr(owner, name)
 
     def _sample_action(
         self,
@@ -549,7 +578,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             samples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             try:
-                metrics = self.train_step(samples)
+                with self._compiled_update():
+                    metrics = self.train_step(samples)
             except NonFiniteUpdateError:
                 if not self.skip_nonfinite_updates:
                     raise
@@ -857,7 +887,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_latent_state"]
+        return [*super()._excluded_save_params(), "_latent_state", "_compiled_functions"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [

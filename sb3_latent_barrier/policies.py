@@ -177,6 +177,28 @@ class LatentBarrierPolicy(BasePolicy):
         )
         return data
 
+    def compile_targets(self) -> list[tuple[th.nn.Module, str]]:
+        """The callables that ``LatentBarrierAgent(torch_compile=True)`` compiles for its updates: the RSSM step
+        (GRU cell, prior, posterior), the MLP heads (reward, safety predictor, continuation, critics and their
+        targets, barrier), the image encoder and decoder. ``benchmarks/compile_speed.py`` measures each group; the
+        actor's sample stays eager, where compiling it did not pay.
+
+        :return: ``(owner, attribute)`` pairs; compiling sets ``owner.attribute`` to the compiled callable
+        """
+        rssm = self.world_model.rssm
+        heads: list[th.nn.Module] = [
+            self.world_model.reward_head,
+            self.world_model.cost_head,
+            self.world_model.continue_head,
+            self.critic,
+            self.critic_target,
+            self.cost_critic,
+            self.cost_critic_target,
+            self.barrier,
+        ]
+        modules = [*heads, self.world_model.encoder, self.world_model.decoder]
+        return [(rssm, "recurrent"), (rssm, "prior"), (rssm, "posterior")] + [(module, "forward") for module in modules]
+
     @property
     def action_dim(self) -> int:
         return int(np.prod(self.action_space.shape))  # type: ignore[arg-type]

@@ -2,15 +2,20 @@
 
 import json
 import math
+import shutil
 import statistics
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
 import torch as th
 
 import torch.nn.functional as F
+from test_agent import TINY, DotEnv
 
+from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.world_model import ConvDecoder, ConvEncoder, normalize_image
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "update_throughput.py"
@@ -198,3 +203,63 @@ def test_conv_layout_switch_computes_the_same_and_restores_channels_last():
     assert encoder.net[0].weight.is_contiguous(memory_format=th.channels_last)
     assert decoder.net[2].weight.is_contiguous(memory_format=th.channels_last)
     assert decoder.net[0].weight.is_contiguous()  # the matmul layer keeps its plain layout
+
+
+needs_cxx = pytest.mark.skipif(
+    shutil.which("g++") is None and shutil.which("c++") is None, reason="torch.compile on CPU needs a C++ compiler"
+)
+
+
+@needs_cxx
+def test_compile_speed_benchmark_writes_its_json(tmp_path):
+    """benchmarks/compile_speed.py on a tiny agent, one group (schema and arithmetic, not speed)."""
+    sys.path.insert(0, str(BENCHMARK.parent))
+    import compile_speed
+
+    out = tmp_path / "compile_speed.json"
+    results = compile_speed.main(["--tiny", "--groups", "heads", "--repeats", "2", "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    assert list(results["groups"]) == ["heads"]
+    entry = results["groups"]["heads"]
+    assert entry["functions"] == ["Sequential.forward"] * 3 + ["Critic.forward"] * 4 + ["BarrierNetwork.forward"]
+    medians = {variant: statistics.median(values) for variant, values in entry["s_per_update_all"].items()}
+    assert all(len(values) == 2 for values in entry["s_per_update_all"].values())
+    assert medians == entry["s_per_update"]
+    assert math.isclose(entry["speedup"], medians["eager"] / medians["compiled"])
+    saving = medians["eager"] - medians["compiled"]
+    if saving > 0:
+        assert math.isclose(entry["updates_to_repay"], entry["compile_s"] / saving)
+    else:
+        assert entry["updates_to_repay"] is None
+    assert entry["compile_s"] >= 0
+
+
+@needs_cxx
+def test_torch_compile_trains_like_eager_and_leaves_plain_modules(tmp_path):
+    """``torch_compile=True``: the same losses and weights as eager after a few updates (fp32), compiled only inside
+    the updates, and a save / load that acts the same."""
+    settings = {**TINY, "learning_starts": 40, "train_freq": 20, "gradient_steps": 1}
+    models = {}
+    for compiled in (False, True):
+        model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, torch_compile=compiled, **settings)
+        model.learn(80)
+        models[compiled] = model
+    eager, compiled_model = models[False], models[True]
+    assert compiled_model._compiled_functions is not None
+    assert len(compiled_model._compiled_functions) == len(compiled_model.policy.compile_targets()) == 13
+    for owner, name in compiled_model.policy.compile_targets():
+        assert name not in vars(owner)  # back to the plain methods outside the updates
+    assert eager._n_updates == compiled_model._n_updates == 2
+    for (name, value), (_, compiled_value) in zip(
+        eager.policy.state_dict().items(), compiled_model.policy.state_dict().items(), strict=True
+    ):
+        th.testing.assert_close(compiled_value, value, rtol=1e-4, atol=1e-5, msg=name)
+
+    path = tmp_path / "compiled.zip"
+    compiled_model.save(path)
+    loaded = LatentBarrierAgent.load(path)
+    assert loaded.torch_compile and loaded._compiled_functions is None
+    observation = DotEnv().reset(seed=1)[0]
+    action, _ = compiled_model.predict(observation, deterministic=True)
+    loaded_action, _ = loaded.predict(observation, deterministic=True)
+    np.testing.assert_allclose(loaded_action, action)
