@@ -25,23 +25,25 @@ RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
 
-def learn_smoke_rows() -> list[str]:
+def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
     rows = []
-    for path in sorted(RESULTS.glob("learn_smoke*/learn_smoke.json")):
+    for path in sorted(results.glob("learn_smoke*/learn_smoke.json")):
         result = json.loads(path.read_text())
         agreement = result["barrier_sign_agreement"]
         train_costs = result["train_episode_costs"]
         costly = sum(cost > 0 for cost in train_costs)
+        half = len(train_costs) // 2
         rows.append(
             f"| {result['env_steps']:,} | {result['updates']} | {result['seed']} | {result.get('cost_pos_weight', 10.0):g} | "
             f"{result.get('barrier_decrease_coef', 1.0):g} | {result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result.get('seed_action_hold', 1)} | {costly} / {len(train_costs)} | "
+            f"{sum(train_costs[:half]):.0f} / {sum(train_costs):.0f} | "
             f"{_score(result['safety_predictor_auc'])} | "
             f"{_score(agreement['overall'])} | {_score(agreement['balanced'])} | "
             f"{_score(result['barrier_sign_agreement_with_predicted_labels']['overall'])} | "
             f"{result.get('eval_episodes', 4)} | {result['eval_unsafe_steps']} / {result['eval_steps']} | "
             f"{_random_behaviour_cells(result.get('random_behaviour'))} | {result['train_wall_s']:.0f} | "
-            f"`{path.relative_to(ROOT)}` |"
+            f"`{_shown(path)}` |"
         )
     return rows
 
@@ -387,11 +389,12 @@ def render() -> str:
             "scored on held-out episodes:",
             "",
             "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | seed action hold | "
-            "training episodes with cost | safety-predictor ROC AUC | barrier sign agreement | balanced | "
+            "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
+            "barrier sign agreement | balanced | "
             "agreement with predicted labels | held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -401,7 +404,9 @@ def render() -> str:
             "predictor's probability was corrected for its class weight. Unsafe chunk fraction: the share of each "
             "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
             "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
-            "SB3's i.i.d. uniform draw). Random-action columns: the same number of held-out episodes (other seeds) "
+            "SB3's i.i.d. uniform draw). Training cost: the summed cost of the training episodes (the first half of "
+            "them, and all), the unsafe examples the safety predictor learns from. Random-action columns: the same "
+            "number of held-out episodes (other seeds) "
             "driven by uniform random actions held 10 steps, which the model only filters "
             "(`collect_latent_episodes(random_action_hold=10)`); the agent's own episodes meet the hazards its "
             "model failed to foresee, random actions meet them whatever the model believes. A dash: not scored, or "

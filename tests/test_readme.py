@@ -146,3 +146,20 @@ def test_learn_smoke_cells_show_undefined_scores_as_dashes():
     scores = {"eval_unsafe_steps": 0, "eval_steps": 6000, "safety_predictor_auc": float("nan"),
               "barrier_sign_agreement": {"overall": 0.9}}
     assert readme_results._random_behaviour_cells(scores) == "0 / 6000 | - | 0.900"
+
+
+def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
+    run = tmp_path / "learn_smoke_example"
+    run.mkdir()
+    result = {
+        "env_steps": 16000, "updates": 360, "seed": 2, "cost_pos_weight": 50.0, "seed_action_hold": 1,
+        "train_episode_costs": [0.0, 33.0, 0.0, 0.0, 0.0, 176.0], "safety_predictor_auc": 0.858,
+        "barrier_sign_agreement": {"overall": 0.809, "balanced": 0.746},
+        "barrier_sign_agreement_with_predicted_labels": {"overall": 0.799},
+        "eval_episodes": 12, "eval_unsafe_steps": 212, "eval_steps": 6000, "train_wall_s": 569.0,
+    }
+    (run / "learn_smoke.json").write_text(json.dumps(result))
+    (row,) = readme_results.learn_smoke_rows(tmp_path)
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[7:10] == ["2 / 6", "33 / 209", "0.858"]
+    assert cells[-1] == f"`{run / 'learn_smoke.json'}`"
