@@ -141,10 +141,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         is not finite, instead of stopping with an error naming the loss terms
     :param precision: ``"bf16"`` autocast with fp32 master weights, ``"fp32"``, or ``"auto"`` (bf16 where the
         hardware has fast bf16: AMX / AVX-512 CPUs and CUDA)
-    :param torch_compile: compile the RSSM step and the MLP heads with ``torch.compile`` (inductor, fixed shapes;
-        on CPU it needs a C++ compiler) for the updates; acting stays eager. It costs a compile of about a minute
-        on the first updates and a few more seconds per new batch shape; ``benchmarks/compile_speed.py`` measures
-        what it saves per update (``benchmarks/results/compile_speed.json``)
+    :param torch_compile: compile the RSSM step, the MLP heads and the image encoder and decoder with
+        ``torch.compile`` (inductor, fixed shapes; on CPU it needs a C++ compiler) for the updates; acting stays
+        eager. ``benchmarks/compile_speed.py`` measured 1.08x per reference-size update on a 2-core AMX CPU after
+        about 90 s of compiling (``benchmarks/results/compile_speed.json``), so it pays on long runs only
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
     :param replay_buffer_class: defaults to :class:`~sb3_latent_barrier.buffers.SequenceReplayBuffer`
     :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor), e.g.
