@@ -65,6 +65,13 @@ def main() -> None:
     parser.add_argument("--env-steps", type=int, default=20_000, help="environment steps (agent steps x action repeat)")
     parser.add_argument("--eval-episodes", type=int, default=12, help="held-out episodes scored (500 agent steps each)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--env-seed",
+        type=int,
+        default=None,
+        help="seed of the training episodes (layouts) and of the seed phase's random actions (default: --seed); "
+        "--seed still sets the initial weights, the sampling and the held-out episodes",
+    )
     parser.add_argument("--learning-starts", type=int, default=2000, help="random agent steps first (4 seed episodes)")
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
     parser.add_argument("--safety-mode", default="barrier")
@@ -106,7 +113,8 @@ def main() -> None:
 def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict]:
     """Train on ``args.env_steps`` environment steps; return the model and the training record."""
     agent_steps = args.env_steps // ACTION_REPEAT
-    env = VecTransposeImage(make_env(args.env_id, args.seed, str(out / "train_monitor")))
+    env_seed = args.seed if args.env_seed is None else args.env_seed
+    env = VecTransposeImage(make_env(args.env_id, env_seed, str(out / "train_monitor")))
     model = LatentBarrierAgent(
         "CnnPolicy",
         env,
@@ -127,6 +135,9 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         seed=args.seed,
         verbose=1,
     )
+    if env_seed != args.seed:  # the constructor seeded the env and the action space with --seed
+        model.env.seed(env_seed)
+        model.action_space.seed(env_seed)
     start = time.time()
     model.learn(agent_steps, log_interval=2)
     train_wall = time.time() - start
@@ -142,6 +153,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "seed": args.seed,
+        "env_seed": env_seed,
         "train_wall_s": round(train_wall, 1),
         "updates": model._n_updates,
         "cost_regret_per_env_step": model.cost_tracker.total_cost / max(args.env_steps, 1),

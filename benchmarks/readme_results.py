@@ -34,7 +34,8 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
         costly = sum(cost > 0 for cost in train_costs)
         half = len(train_costs) // 2
         rows.append(
-            f"| {result['env_steps']:,} | {result['updates']} | {result['seed']} | {result.get('cost_pos_weight', 10.0):g} | "
+            f"| {result['env_steps']:,} | {result['updates']} | {_seed_cell(result)} | "
+            f"{result.get('cost_pos_weight', 10.0):g} | "
             f"{result.get('barrier_decrease_coef', 1.0):g} | {result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result.get('seed_action_hold', 1)} | {costly} / {len(train_costs)} | "
             f"{sum(train_costs[:half]):.0f} / {sum(train_costs):.0f} | "
@@ -46,6 +47,12 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"`{_shown(path)}` |"
         )
     return rows
+
+
+def _seed_cell(result: dict[str, Any]) -> str:
+    """The run's seed, and the training episodes' own seed where ``--env-seed`` set a different one."""
+    env_seed = result.get("env_seed", result["seed"])
+    return str(result["seed"]) if env_seed == result["seed"] else f"{result['seed']} (episodes {env_seed})"
 
 
 def _random_behaviour_cells(scores: dict[str, Any] | None) -> str:
@@ -404,7 +411,9 @@ def render() -> str:
             "predictor's probability was corrected for its class weight. Unsafe chunk fraction: the share of each "
             "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
             "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
-            "SB3's i.i.d. uniform draw). Training cost: the summed cost of the training episodes (the first half of "
+            "SB3's i.i.d. uniform draw). Seed `s (episodes e)`: weights and sampling from seed s, training "
+            "episodes and seed-phase actions from seed e (`--env-seed`), held-out episodes of seed s. "
+            "Training cost: the summed cost of the training episodes (the first half of "
             "them, and all), the unsafe examples the safety predictor learns from. Random-action columns: the same "
             "number of held-out episodes (other seeds) "
             "driven by uniform random actions held 10 steps, which the model only filters "

@@ -163,3 +163,9 @@ def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[7:10] == ["2 / 6", "33 / 209", "0.858"]
     assert cells[-1] == f"`{run / 'learn_smoke.json'}`"
+
+
+def test_learn_smoke_seed_cell_names_the_episode_seed_only_where_it_differs():
+    assert readme_results._seed_cell({"seed": 2}) == "2"
+    assert readme_results._seed_cell({"seed": 2, "env_seed": 2}) == "2"
+    assert readme_results._seed_cell({"seed": 2, "env_seed": 0}) == "2 (episodes 0)"
