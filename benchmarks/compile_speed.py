@@ -11,8 +11,9 @@ alike:
 - ``updates_to_repay``: ``compile_s`` over the time one compiled update saves (``null`` where it saves none).
 
 Inductor keeps generated kernels in an on-disk cache (``TORCHINDUCTOR_CACHE_DIR``): point it at an empty
-folder to time cold compiles. ``torch_compile`` runs after ``rssm_step``, ``heads`` and ``conv`` and so finds their
-kernels cached: its ``compile_s`` is a warm one.
+folder to time cold compiles; the JSON records the folder and whether it held anything at the start. In the
+default order ``torch_compile`` runs after ``rssm_step``, ``heads`` and ``conv`` and finds their kernels cached, so
+its ``compile_s`` is a warm one; ``--groups torch_compile`` alone times it cold.
 
 Groups, each compiled on its own:
 
@@ -33,10 +34,9 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -92,12 +92,6 @@ class Switch:
             setattr(owner, name, function)
 
 
-def _seconds(function: Callable[[], object]) -> float:
-    start = time.perf_counter()
-    function()
-    return time.perf_counter() - start
-
-
 def measure_group(group: str, args: argparse.Namespace) -> dict[str, Any]:
     """Compile ``group`` on a fresh agent and time eager and compiled updates alternately.
 
@@ -112,13 +106,14 @@ def measure_group(group: str, args: argparse.Namespace) -> dict[str, Any]:
     samples = update_throughput.synthetic_samples(size["batch_size"], size["sequence_length"], 2, model.device, args.seed)
     switch = Switch(group_targets(model, group))
     model.train_step(samples)  # eager warm-up
-    first_compiled = _seconds(lambda: (switch.use(True), model.train_step(samples)))
+    switch.use(True)
+    first_compiled = update_throughput._timed(lambda: model.train_step(samples), model.device)
     eager, compiled = [], []
     for _ in range(args.repeats):
         switch.use(False)
-        eager.append(_seconds(lambda: model.train_step(samples)))
+        eager.append(update_throughput._timed(lambda: model.train_step(samples), model.device))
         switch.use(True)
-        compiled.append(_seconds(lambda: model.train_step(samples)))
+        compiled.append(update_throughput._timed(lambda: model.train_step(samples), model.device))
     switch.use(False)
     eager_median, compiled_median = statistics.median(eager), statistics.median(compiled)
     compile_s = max(first_compiled - eager_median, 0.0)
@@ -154,7 +149,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.repeats < 1 or args.threads < 1:
         parser.error("--repeats and --threads must be >= 1")
     th.set_num_threads(args.threads)
-    results: dict[str, Any] = {"load_average_at_start": load_average(), "groups": {}}
+    cache_dir = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    results: dict[str, Any] = {
+        "load_average_at_start": load_average(),
+        "inductor_cache_dir": cache_dir,
+        "inductor_cache_empty_at_start": cache_dir is not None and not any(Path(cache_dir).glob("*")),
+        "groups": {},
+    }
     for group in args.groups:
         results["groups"][group] = measure_group(group, args)
     results["machine"] = {"cpu_model": cpu_model(), "torch_threads": args.threads, "torch_version": th.__version__}

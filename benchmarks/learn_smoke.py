@@ -69,8 +69,9 @@ def main() -> None:
         "--env-seed",
         type=int,
         default=None,
-        help="seed of the training episodes (layouts) and of the seed phase's random actions (default: --seed); "
-        "--seed still sets the initial weights, the sampling and the held-out episodes",
+        help="seed of the training env's episode draws and of the seed phase's random actions (default: --seed); "
+        "--seed still sets the initial weights, the sampling and the held-out episodes. Goals respawn where the "
+        "robot reaches them, so layouts after the seed phase also depend on the policy",
     )
     parser.add_argument("--learning-starts", type=int, default=2000, help="random agent steps first (4 seed episodes)")
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")

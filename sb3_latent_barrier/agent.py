@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import pathlib
 import pickle
+import shutil
 import zipfile
 from collections.abc import Iterable, Iterator
 from typing import Any, ClassVar, TypeVar
@@ -143,8 +145,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         hardware has fast bf16: AMX / AVX-512 CPUs and CUDA)
     :param torch_compile: compile the RSSM step, the MLP heads and the image encoder and decoder with
         ``torch.compile`` (inductor, fixed shapes; on CPU it needs a C++ compiler) for the updates; acting stays
-        eager. ``benchmarks/compile_speed.py`` measured 1.08x per reference-size update on a 2-core AMX CPU after
-        about 90 s of compiling (``benchmarks/results/compile_speed.json``), so it pays on long runs only
+        eager. ``benchmarks/compile_speed.py`` measured 1.08x per reference-size update on a 2-core AMX CPU, after
+        about 90 s of compiling (its three groups' cold compiles; ``benchmarks/results/compile_speed.json``), so it
+        pays on long runs only. Each new batch shape compiles again; torch.compile keeps 8 versions of a function
+        per process, so build one compiled agent per process
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
     :param replay_buffer_class: defaults to :class:`~sb3_latent_barrier.buffers.SequenceReplayBuffer`
     :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor), e.g.
@@ -348,6 +352,14 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         super()._setup_model()
         self.use_bf16 = self.precision == "bf16" or (self.precision == "auto" and bf16_supported(self.device))
         self._compiled_functions = None  # compiled for the policy just built, at its first update
+        if self.torch_compile and self.device.type == "cpu":
+            compiler = os.environ.get("CXX", "g++")
+            if shutil.which(compiler) is None:
+                raise ValueError(
+                    f"torch_compile=True on the CPU needs the C++ compiler torch.compile builds with ({compiler!r}, "
+                    "from $CXX or else g++), and none was found; install g++, point $CXX at a compiler, or pass "
+                    "torch_compile=False."
+                )
         self._cost_budget = discounted_cost_budget(self.cost_limit, self.episode_length, self.gamma)
 
     @staticmethod
@@ -371,21 +383,22 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     @contextlib.contextmanager
     def _compiled_update(self) -> Iterator[None]:
         """With ``torch_compile``, the policy's :meth:`~LatentBarrierPolicy.compile_targets` run compiled inside this
-        block. They are installed as instance attributes only here, so acting, copies and saves see plain modules."""
+        block. They are installed as instance attributes only here, so acting and saves see plain modules; they are
+        compiled again for a replaced policy, and copies of the agent drop them (:meth:`__getstate__`)."""
         if not self.torch_compile:
             yield
             return
-        if self._compiled_functions is None:
-            self._compiled_functions = [
-                (owner, name, th.compile(getattr(owner, name), dynamic=False))
-                for owner, name in self.policy.compile_targets()
-            ]
-        for owner, name, function in self._compiled_functions:
+        targets = self.policy.compile_targets()
+        compiled = self._compiled_functions
+        if compiled is None or any(owner is not target for (owner, _, _), (target, _) in zip(compiled, targets, strict=True)):
+            compiled = [(owner, name, th.compile(getattr(owner, name), dynamic=False)) for owner, name in targets]
+            self._compiled_functions = compiled
+        for owner, name, function in compiled:
             setattr(owner, name, function)
         try:
             yield
         finally:
-            for owner, name, _ in self._compiled_functions:
+            for owner, name, _ in compiled:
                 delattr(owner, name)
 
     def _sample_action(
@@ -885,6 +898,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 f"{found[1]}, but this agent has {self.observation_space} and {self.action_space}; load a buffer "
                 "saved from the same env."
             )
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The compiled functions wrap this agent's own modules: a copy or pickle drops them and compiles its own."""
+        return {**self.__dict__, "_compiled_functions": None}
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_latent_state", "_compiled_functions"]

@@ -1,7 +1,10 @@
 """The update-throughput benchmark end to end at ``--tiny`` sizes: its JSON schema and arithmetic, not its speed."""
 
+import copy
 import json
 import math
+import os
+import pickle
 import shutil
 import statistics
 import subprocess
@@ -206,7 +209,7 @@ def test_conv_layout_switch_computes_the_same_and_restores_channels_last():
 
 
 needs_cxx = pytest.mark.skipif(
-    shutil.which("g++") is None and shutil.which("c++") is None, reason="torch.compile on CPU needs a C++ compiler"
+    shutil.which(os.environ.get("CXX", "g++")) is None, reason="torch.compile on CPU needs $CXX or g++"
 )
 
 
@@ -217,7 +220,11 @@ def test_compile_speed_benchmark_writes_its_json(tmp_path):
     import compile_speed
 
     out = tmp_path / "compile_speed.json"
-    results = compile_speed.main(["--tiny", "--groups", "heads", "--repeats", "2", "--json", str(out)])
+    threads = th.get_num_threads()
+    try:
+        results = compile_speed.main(["--tiny", "--groups", "heads", "--repeats", "2", "--json", str(out)])
+    finally:
+        th.set_num_threads(threads)
     assert json.loads(out.read_text()) == json.loads(json.dumps(results))
     assert list(results["groups"]) == ["heads"]
     entry = results["groups"]["heads"]
@@ -231,19 +238,21 @@ def test_compile_speed_benchmark_writes_its_json(tmp_path):
         assert math.isclose(entry["updates_to_repay"], entry["compile_s"] / saving)
     else:
         assert entry["updates_to_repay"] is None
-    assert entry["compile_s"] >= 0
 
 
 @needs_cxx
 def test_torch_compile_trains_like_eager_and_leaves_plain_modules(tmp_path):
-    """``torch_compile=True``: the same losses and weights as eager after a few updates (fp32), compiled only inside
-    the updates, and a save / load that acts the same."""
+    """``torch_compile=True``: the same weights as eager after a few updates (fp32), compiled graphs actually run,
+    compiled functions installed only inside the updates (also when one fails), and a save / load that acts the same."""
     settings = {**TINY, "learning_starts": 40, "train_freq": 20, "gradient_steps": 1}
     models = {}
+    th._dynamo.utils.counters.clear()
     for compiled in (False, True):
         model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, torch_compile=compiled, **settings)
         model.learn(80)
         models[compiled] = model
+        graphs = th._dynamo.utils.counters["stats"]["unique_graphs"]
+        assert graphs > 0 if compiled else graphs == 0
     eager, compiled_model = models[False], models[True]
     assert compiled_model._compiled_functions is not None
     assert len(compiled_model._compiled_functions) == len(compiled_model.policy.compile_targets()) == 13
@@ -263,3 +272,34 @@ def test_torch_compile_trains_like_eager_and_leaves_plain_modules(tmp_path):
     action, _ = compiled_model.predict(observation, deterministic=True)
     loaded_action, _ = loaded.predict(observation, deterministic=True)
     np.testing.assert_allclose(loaded_action, action)
+
+
+@needs_cxx
+def test_torch_compile_copies_compile_their_own_and_a_failed_update_restores_the_modules():
+    settings = {**TINY, "learning_starts": 40, "train_freq": 20, "gradient_steps": 1}
+    model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, torch_compile=True, **settings)
+    model.learn(60)
+    assert model._compiled_functions is not None
+    model.env = None  # an SB3 agent deep-copies without its env
+    copied = copy.deepcopy(model)
+    assert copied._compiled_functions is None and model._compiled_functions is not None
+    assert pickle.loads(pickle.dumps(model))._compiled_functions is None
+
+    def failing_step(samples):
+        for owner, name in copied.policy.compile_targets():
+            assert callable(vars(owner)[name])  # installed for the update
+        raise RuntimeError("update failed")
+
+    copied.train_step = failing_step
+    with pytest.raises(RuntimeError, match="update failed"):
+        copied.train(1, settings["batch_size"])
+    # compiled for the copy's own modules, and removed again although the update raised
+    for (owner, _, _), (target, name) in zip(copied._compiled_functions, copied.policy.compile_targets(), strict=True):
+        assert owner is target and name not in vars(owner)
+
+
+def test_torch_compile_without_a_cpu_compiler_is_refused(monkeypatch):
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    with pytest.raises(ValueError, match=r"torch_compile=True on the CPU needs the C\+\+ compiler .*torch_compile=False"):
+        LatentBarrierAgent("CnnPolicy", DotEnv(), torch_compile=True, device="cpu", **TINY)
+    LatentBarrierAgent("CnnPolicy", DotEnv(), torch_compile=False, device="cpu", **TINY)
