@@ -145,8 +145,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         hardware has fast bf16: AMX / AVX-512 CPUs and CUDA)
     :param torch_compile: compile the RSSM step, the MLP heads and the image encoder and decoder with
         ``torch.compile`` (inductor, fixed shapes; on CPU it needs a C++ compiler) for the updates; acting stays
-        eager. ``benchmarks/compile_speed.py`` measured 1.08x per reference-size update on a 2-core AMX CPU, after
-        about 90 s of compiling (its three groups' cold compiles; ``benchmarks/results/compile_speed.json``), so it
+        eager. ``benchmarks/compile_speed.py`` measured 1.09x per reference-size update on a 2-core AMX CPU, after
+        about 80 s of compiling (its three groups' cold compiles; ``benchmarks/results/compile_speed.json``), so it
         pays on long runs only. Each new batch shape compiles again; torch.compile keeps 8 versions of a function
         per process, so build one compiled agent per process
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
