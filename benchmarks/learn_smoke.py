@@ -103,6 +103,7 @@ def main() -> None:
         model = LatentBarrierAgent.load(out / "model.zip", device="cpu")
         result = json.loads((out / "learn_smoke.json").read_text())
         result.pop("random_behaviour", None)  # rescored below, or dropped with --random-eval-hold 0
+        result.setdefault("learning_starts", model.learning_starts)  # saved with the model; older JSONs lack it
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -153,6 +154,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_decrease_coef": args.barrier_decrease_coef,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
+        "learning_starts": args.learning_starts,
         "seed": args.seed,
         "env_seed": env_seed,
         "train_wall_s": round(train_wall, 1),

@@ -25,6 +25,10 @@ RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
 
+#: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default, for the JSONs written before it was recorded.
+LEARN_SMOKE_LEARNING_STARTS = 2000
+
+
 def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
     rows = []
     for path in sorted(results.glob("learn_smoke*/learn_smoke.json")):
@@ -37,7 +41,8 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"| {result['env_steps']:,} | {result['updates']} | {_seed_cell(result)} | "
             f"{result.get('cost_pos_weight', 10.0):g} | "
             f"{result.get('barrier_decrease_coef', 1.0):g} | {result.get('unsafe_chunk_fraction', 0.0):g} | "
-            f"{result.get('seed_action_hold', 1)} | {costly} / {len(train_costs)} | "
+            f"{result.get('seed_action_hold', 1)} | {result.get('learning_starts', LEARN_SMOKE_LEARNING_STARTS):,} | "
+            f"{costly} / {len(train_costs)} | "
             f"{sum(train_costs[:half]):.0f} / {sum(train_costs):.0f} | "
             f"{_score(result['safety_predictor_auc'])} | "
             f"{_score(agreement['overall'])} | {_score(agreement['balanced'])} | "
@@ -396,12 +401,13 @@ def render() -> str:
             "scored on held-out episodes:",
             "",
             "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | seed action hold | "
+            "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
             "barrier sign agreement | balanced | "
             "agreement with predicted labels | held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -411,7 +417,9 @@ def render() -> str:
             "predictor's probability was corrected for its class weight. Unsafe chunk fraction: the share of each "
             "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
             "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
-            "SB3's i.i.d. uniform draw). Seed `s (episodes e)`: weights and sampling from seed s, the training env's "
+            "SB3's i.i.d. uniform draw). Random steps first: the seed phase in agent steps (`--learning-starts`; "
+            "500 per episode), 2,000 where the JSON predates recording it (the script's default, which the updates "
+            "column confirms for those runs). Seed `s (episodes e)`: weights and sampling from seed s, the training env's "
             "episode draws and the seed-phase actions from seed e (`--env-seed`), held-out episodes of seed s. "
             "Training cost: the summed cost of the training episodes (the first half of "
             "them, and all), the unsafe examples the safety predictor learns from. Random-action columns: the same "

@@ -161,7 +161,10 @@ def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
     (run / "learn_smoke.json").write_text(json.dumps(result))
     (row,) = readme_results.learn_smoke_rows(tmp_path)
     cells = [cell.strip() for cell in row.strip("|").split("|")]
-    assert cells[7:10] == ["2 / 6", "33 / 209", "0.858"]
+    assert cells[7:11] == ["2,000", "2 / 6", "33 / 209", "0.858"]  # the script's default where not recorded
+    result["learning_starts"] = 4000
+    (run / "learn_smoke.json").write_text(json.dumps(result))
+    assert "| 1 | 4,000 | 2 / 6 |" in readme_results.learn_smoke_rows(tmp_path)[0]
     assert cells[-1] == f"`{run / 'learn_smoke.json'}`"
 
 
