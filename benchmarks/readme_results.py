@@ -397,7 +397,8 @@ def render() -> str:
     if smoke:
         lines += [
             "What the latent model and the barrier learn on PointGoal1 from pixels, small configuration, "
-            "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`, with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
+            "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`, "
+            "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
             "scored on held-out episodes:",
             "",
             "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | seed action hold | "
