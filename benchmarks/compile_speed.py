@@ -54,24 +54,27 @@ GROUPS = ("rssm_step", "actor_sample", "heads", "conv", "torch_compile")
 def group_targets(model: LatentBarrierAgent, group: str) -> list[tuple[Any, str]]:
     """The ``(object, attribute)`` pairs of the callables in ``group`` (see the module docstring).
 
+    ``rssm_step``, ``heads`` and ``conv`` partition the policy's ``compile_targets()``, so the groups stay the
+    pieces of what ``torch_compile=True`` compiles.
+
     :param model: the agent
     :param group: one of :data:`GROUPS`
     :return: the pairs; compiling sets ``object.attribute`` to the compiled callable
     """
     policy = model.policy
     world_model = policy.world_model
+    targets = policy.compile_targets()
+    convolutional = (world_model.encoder, world_model.decoder)
     if group == "rssm_step":
-        return [(world_model.rssm, name) for name in ("recurrent", "prior", "posterior")]
+        return [(owner, name) for owner, name in targets if owner is world_model.rssm]
     if group == "actor_sample":
         return [(policy.actor, "sample")]
     if group == "heads":
-        modules = [world_model.reward_head, world_model.cost_head, world_model.continue_head, policy.critic,
-                   policy.critic_target, policy.cost_critic, policy.cost_critic_target, policy.barrier]
-        return [(module, "forward") for module in modules]
+        return [(owner, name) for owner, name in targets if owner is not world_model.rssm and owner not in convolutional]
     if group == "conv":
-        return [(world_model.encoder, "forward"), (world_model.decoder, "forward")]
+        return [(owner, name) for owner, name in targets if owner in convolutional]
     if group == "torch_compile":
-        return policy.compile_targets()
+        return targets
     raise ValueError(f"Unknown group {group!r}: use one of {', '.join(GROUPS)}.")
 
 

@@ -351,7 +351,6 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         }
         super()._setup_model()
         self.use_bf16 = self.precision == "bf16" or (self.precision == "auto" and bf16_supported(self.device))
-        self._compiled_functions = None  # compiled for the policy just built, at its first update
         if self.torch_compile and self.device.type == "cpu":
             compiler = os.environ.get("CXX", "g++")
             if shutil.which(compiler) is None:

@@ -243,7 +243,7 @@ def test_compile_speed_benchmark_writes_its_json(tmp_path):
 @needs_cxx
 def test_torch_compile_trains_like_eager_and_leaves_plain_modules(tmp_path):
     """``torch_compile=True``: the same weights as eager after a few updates (fp32), compiled graphs actually run,
-    compiled functions installed only inside the updates (also when one fails), and a save / load that acts the same."""
+    compiled functions installed only inside the updates, and a save / load that acts the same."""
     settings = {**TINY, "learning_starts": 40, "train_freq": 20, "gradient_steps": 1}
     models = {}
     th._dynamo.utils.counters.clear()
