@@ -80,6 +80,12 @@ def main() -> None:
     parser.add_argument("--cost-pos-weight", type=float, default=50.0, help="BCE weight of unsafe steps")
     parser.add_argument("--barrier-decrease-coef", type=float, default=1.0, help="weight of the barrier's decrease term")
     parser.add_argument(
+        "--barrier-learning-rate",
+        type=float,
+        default=None,
+        help="the barrier's own learning rate (default: the actor's, 8e-5, as in the paper's code)",
+    )
+    parser.add_argument(
         "--unsafe-chunk-fraction", type=float, default=0.0, help="share of each batch drawn from chunks with a cost"
     )
     parser.add_argument(
@@ -104,6 +110,7 @@ def main() -> None:
         result = json.loads((out / "learn_smoke.json").read_text())
         result.pop("random_behaviour", None)  # rescored below, or dropped with --random-eval-hold 0
         result.setdefault("learning_starts", model.learning_starts)  # saved with the model; older JSONs lack it
+        result.setdefault("barrier_learning_rate", model.barrier_learning_rate)
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -131,6 +138,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         safety_mode=args.safety_mode,
         cost_pos_weight=args.cost_pos_weight,
         barrier_coefs=(1.0, args.barrier_decrease_coef, 1.0),
+        barrier_learning_rate=args.barrier_learning_rate,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
         policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
@@ -152,6 +160,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "safety_mode": args.safety_mode,
         "cost_pos_weight": args.cost_pos_weight,
         "barrier_decrease_coef": args.barrier_decrease_coef,
+        "barrier_learning_rate": model.barrier_learning_rate,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,

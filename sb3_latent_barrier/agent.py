@@ -129,6 +129,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         10 steps (1.72 m; ``benchmarks/seed_exploration.py``), so the safety predictor sees unsafe steps before
         the actor takes over
     :param actor_learning_rate: actor + barrier learning rate (the paper's code: 8e-5)
+    :param barrier_learning_rate: the barrier's own learning rate, or ``None`` for ``actor_learning_rate`` (the
+        paper's code). The barrier learns only from its hinge terms, and at 8e-5 it lags far behind the safety
+        predictor whose labels it fits when the run makes few updates (``benchmarks/learn_smoke.py``)
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
     :param free_nats: KL floor (PlaNet / Dreamer / the paper's code: 3)
@@ -197,6 +200,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         exploration_noise: float = 0.1,
         seed_action_hold: int = 1,
         actor_learning_rate: float = 8e-5,
+        barrier_learning_rate: float | None = None,
         critic_learning_rate: float = 8e-5,
         entropy_coef: float = 1e-4,
         free_nats: float = 3.0,
@@ -233,6 +237,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             exploration_noise=exploration_noise,
             seed_action_hold=seed_action_hold,
             episode_length=episode_length,
+            barrier_learning_rate=barrier_learning_rate,
         )
         super().__init__(
             policy,
@@ -275,6 +280,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self._held_actions: np.ndarray | None = None
         self._held_steps: np.ndarray | None = None
         self.actor_learning_rate = actor_learning_rate
+        self.barrier_learning_rate = barrier_learning_rate
         self.critic_learning_rate = critic_learning_rate
         self.entropy_coef = entropy_coef
         self.free_nats = free_nats
@@ -314,6 +320,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         exploration_noise: float,
         seed_action_hold: int,
         episode_length: int,
+        barrier_learning_rate: float | None,
     ) -> None:
         if safety_mode not in SAFETY_MODES:
             raise ValueError(f"Unknown safety_mode {safety_mode!r}: choose one of {', '.join(SAFETY_MODES)}.")
@@ -337,6 +344,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             raise ValueError(f"gae_lambda must be in [0, 1], got {gae_lambda}.")
         if exploration_noise < 0:
             raise ValueError(f"exploration_noise must be >= 0, got {exploration_noise}.")
+        if barrier_learning_rate is not None and not (np.isfinite(barrier_learning_rate) and barrier_learning_rate > 0):
+            raise ValueError(
+                f"barrier_learning_rate must be a positive number, or None to train the barrier at actor_learning_rate, "
+                f"got {barrier_learning_rate!r}."
+            )
 
     def _setup_model(self) -> None:
         self.policy_class.check_spaces(self.observation_space, self.action_space)  # type: ignore[attr-defined]
@@ -346,6 +358,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "sequence_length": self.sequence_length}
         self.policy_kwargs = {
             "actor_learning_rate": self.actor_learning_rate,
+            "barrier_learning_rate": self.barrier_learning_rate,
             "critic_learning_rate": self.critic_learning_rate,
             **self.policy_kwargs,
         }

@@ -45,6 +45,8 @@ class LatentBarrierPolicy(BasePolicy):
     :param hidden_size: width of every MLP (200)
     :param min_std: latent std floor (PlaNet: 0.1)
     :param actor_learning_rate: learning rate of the actor and barrier optimizer (the paper's code: 8e-5)
+    :param barrier_learning_rate: learning rate of the barrier, a second parameter group of the actor's
+        optimizer; ``None`` trains it at ``actor_learning_rate`` in one group (the paper's code)
     :param critic_learning_rate: learning rate of the critics (the paper's code: 8e-5)
     :param optimizer_class: optimizer of all three parts
     :param optimizer_kwargs: extra optimizer arguments (default ``eps=1e-7``, the paper's code)
@@ -64,6 +66,7 @@ class LatentBarrierPolicy(BasePolicy):
         hidden_size: int = 200,
         min_std: float = 0.1,
         actor_learning_rate: float = 8e-5,
+        barrier_learning_rate: float | None = None,
         critic_learning_rate: float = 8e-5,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -85,6 +88,7 @@ class LatentBarrierPolicy(BasePolicy):
         self.min_std = min_std
         self.actor_learning_rate = actor_learning_rate
         self.critic_learning_rate = critic_learning_rate
+        self.barrier_learning_rate = barrier_learning_rate
         self._build(lr_schedule)
 
     @classmethod
@@ -152,8 +156,15 @@ class LatentBarrierPolicy(BasePolicy):
         self.world_model_optimizer = self.optimizer_class(
             self.world_model.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs  # type: ignore[call-arg]
         )
+        if self.barrier_learning_rate is None:
+            actor_groups: list[dict[str, Any]] = [{"params": [*self.actor.parameters(), *self.barrier.parameters()]}]
+        else:
+            actor_groups = [
+                {"params": list(self.actor.parameters())},
+                {"params": list(self.barrier.parameters()), "lr": self.barrier_learning_rate},
+            ]
         self.actor_optimizer = self.optimizer_class(
-            [*self.actor.parameters(), *self.barrier.parameters()], lr=self.actor_learning_rate, **self.optimizer_kwargs  # type: ignore[call-arg]
+            actor_groups, lr=self.actor_learning_rate, **self.optimizer_kwargs  # type: ignore[call-arg]
         )
         self.critic_optimizer = self.optimizer_class(
             [*self.critic.parameters(), *self.cost_critic.parameters()], lr=self.critic_learning_rate, **self.optimizer_kwargs  # type: ignore[call-arg]
@@ -171,6 +182,7 @@ class LatentBarrierPolicy(BasePolicy):
             min_std=self.min_std,
             actor_learning_rate=self.actor_learning_rate,
             critic_learning_rate=self.critic_learning_rate,
+            barrier_learning_rate=self.barrier_learning_rate,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
             lr_schedule=self._dummy_schedule,

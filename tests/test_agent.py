@@ -149,6 +149,25 @@ def test_save_load_identical_actions(policy, obs_mode, tmp_path):
     assert loaded.safety_mode == model.safety_mode and loaded.sequence_length == model.sequence_length
 
 
+def test_barrier_learning_rate_is_its_own_parameter_group(tmp_path):
+    # Default: actor and barrier in one group at actor_learning_rate, as in the paper's code.
+    default = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), seed=0, **TINY)
+    assert [group["lr"] for group in default.policy.actor_optimizer.param_groups] == [8e-5]
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_learning_rate=1e-3, seed=0, **TINY)
+    actor_group, barrier_group = model.policy.actor_optimizer.param_groups
+    assert (actor_group["lr"], barrier_group["lr"]) == (8e-5, 1e-3)
+    assert {id(p) for p in barrier_group["params"]} == {id(p) for p in model.policy.barrier.parameters()}
+    assert {id(p) for p in actor_group["params"]} == {id(p) for p in model.policy.actor.parameters()}
+    barrier_before = [p.detach().clone() for p in model.policy.barrier.parameters()]
+    model.learn(60)
+    # Adam moves each weight by about the learning rate per step: the barrier's steps are the larger ones.
+    barrier_step = max((p - q).abs().max().item() for p, q in zip(model.policy.barrier.parameters(), barrier_before, strict=True))
+    assert barrier_step > 4 * 8e-5
+    model.save(tmp_path / "agent")
+    loaded = LatentBarrierAgent.load(tmp_path / "agent")
+    assert [group["lr"] for group in loaded.policy.actor_optimizer.param_groups] == [8e-5, 1e-3]
+
+
 def test_predict_carries_and_resets_state():
     model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, **TINY)
     obs, _ = DotEnv().reset(seed=0)
