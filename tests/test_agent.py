@@ -161,7 +161,8 @@ def test_barrier_learning_rate_is_its_own_parameter_group(tmp_path):
     barrier_before = [p.detach().clone() for p in model.policy.barrier.parameters()]
     model.learn(60)
     # Adam moves each weight by about the learning rate per step: the barrier's steps are the larger ones.
-    barrier_step = max((p - q).abs().max().item() for p, q in zip(model.policy.barrier.parameters(), barrier_before, strict=True))
+    barrier_after = model.policy.barrier.parameters()
+    barrier_step = max((p - q).abs().max().item() for p, q in zip(barrier_after, barrier_before, strict=True))
     assert barrier_step > 4 * 8e-5
     model.save(tmp_path / "agent")
     loaded = LatentBarrierAgent.load(tmp_path / "agent")
