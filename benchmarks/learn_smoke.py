@@ -80,6 +80,12 @@ def main() -> None:
     parser.add_argument("--cost-pos-weight", type=float, default=50.0, help="BCE weight of unsafe steps")
     parser.add_argument("--barrier-decrease-coef", type=float, default=1.0, help="weight of the barrier's decrease term")
     parser.add_argument(
+        "--barrier-classification-coef",
+        type=float,
+        default=1.0,
+        help="weight of the barrier's safe and unsafe terms (the first and last of barrier_coefs)",
+    )
+    parser.add_argument(
         "--barrier-learning-rate",
         type=float,
         default=None,
@@ -137,7 +143,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         buffer_size=agent_steps + 1000,
         safety_mode=args.safety_mode,
         cost_pos_weight=args.cost_pos_weight,
-        barrier_coefs=(1.0, args.barrier_decrease_coef, 1.0),
+        barrier_coefs=(args.barrier_classification_coef, args.barrier_decrease_coef, args.barrier_classification_coef),
         barrier_learning_rate=args.barrier_learning_rate,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
@@ -160,6 +166,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "safety_mode": args.safety_mode,
         "cost_pos_weight": args.cost_pos_weight,
         "barrier_decrease_coef": args.barrier_decrease_coef,
+        "barrier_classification_coef": args.barrier_classification_coef,
         "barrier_learning_rate": model.barrier_learning_rate,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,

@@ -25,8 +25,10 @@ RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
 
-#: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default, for the JSONs written before it was recorded.
+#: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default when the JSONs that lack it were written.
 LEARN_SMOKE_LEARNING_STARTS = 2000
+#: The barrier's learning rate where ``--barrier-learning-rate`` is not given: the actor's (the paper's code).
+LEARN_SMOKE_ACTOR_LEARNING_RATE = 8e-5
 
 
 def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
@@ -40,7 +42,9 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
         rows.append(
             f"| {result['env_steps']:,} | {result['updates']} | {_seed_cell(result)} | "
             f"{result.get('cost_pos_weight', 10.0):g} | "
-            f"{result.get('barrier_decrease_coef', 1.0):g} | {result.get('unsafe_chunk_fraction', 0.0):g} | "
+            f"{_barrier_coefs_cell(result)} | "
+            f"{result.get('barrier_learning_rate') or LEARN_SMOKE_ACTOR_LEARNING_RATE:g} | "
+            f"{result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result.get('seed_action_hold', 1)} | {result.get('learning_starts', LEARN_SMOKE_LEARNING_STARTS):,} | "
             f"{costly} / {len(train_costs)} | "
             f"{sum(train_costs[:half]):.0f} / {sum(train_costs):.0f} | "
@@ -52,6 +56,12 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"`{_shown(path)}` |"
         )
     return rows
+
+
+def _barrier_coefs_cell(result: dict[str, Any]) -> str:
+    """``barrier_coefs`` (safe, decrease, unsafe) of the run: 1 where the JSON predates recording a weight."""
+    classification = result.get("barrier_classification_coef", 1.0)
+    return f"{classification:g}, {result.get('barrier_decrease_coef', 1.0):g}, {classification:g}"
 
 
 def _seed_cell(result: dict[str, Any]) -> str:
@@ -401,14 +411,15 @@ def render() -> str:
             "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
             "scored on held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | decrease coef | unsafe chunk fraction | seed action hold | "
+            "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | "
+            "unsafe chunk fraction | seed action hold | "
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
             "barrier sign agreement | balanced | "
             "agreement with predicted labels | held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -419,8 +430,12 @@ def render() -> str:
             "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
             "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
             "SB3's i.i.d. uniform draw). Random steps first: the seed phase in agent steps (`--learning-starts`; "
-            "500 per episode), 2,000 where the JSON predates recording it (the script's default, which the updates "
-            "column confirms for those runs). Seed `s (episodes e)`: weights and sampling from seed s, the training env's "
+            "500 per episode), 2,000 where the JSON predates recording it (the script's default then, which the "
+            "updates column confirms for those runs). Barrier learning rate: `--barrier-learning-rate` "
+            "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where not given: the actor's, as in the paper's "
+            "code. Barrier coefs: `barrier_coefs`, the weights of the safe, decrease and unsafe terms "
+            "(`--barrier-classification-coef` sets the first and last, `--barrier-decrease-coef` the middle one). "
+            "Seed `s (episodes e)`: weights and sampling from seed s, the training env's "
             "episode draws and the seed-phase actions from seed e (`--env-seed`), held-out episodes of seed s. "
             "Training cost: the summed cost of the training episodes (the first half of "
             "them, and all), the unsafe examples the safety predictor learns from. Random-action columns: the same "
