@@ -129,9 +129,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         10 steps (1.72 m; ``benchmarks/seed_exploration.py``), so the safety predictor sees unsafe steps before
         the actor takes over
     :param actor_learning_rate: actor + barrier learning rate (the paper's code: 8e-5)
-    :param barrier_learning_rate: the barrier's own learning rate, or ``None`` for ``actor_learning_rate`` (the
-        paper's code). The barrier learns only from its hinge terms, and at 8e-5 it lags far behind the safety
-        predictor whose labels it fits when the run makes few updates (``benchmarks/learn_smoke.py``)
+    :param barrier_learning_rate: the barrier's own learning rate (a second parameter group of the actor's
+        optimizer), or ``None`` for ``actor_learning_rate`` in one group (the paper's code). The barrier learns only
+        from its hinge terms: in 360 updates on PointGoal1 (``benchmarks/learn_smoke.py``, 20k env steps, 3 seeds)
+        it agreed with the safety predictor's labels on 0.83-0.96 of held-out steps at 8e-5, 0.91-0.96 at 1e-3
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
     :param free_nats: KL floor (PlaNet / Dreamer / the paper's code: 3)
