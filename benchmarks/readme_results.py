@@ -266,7 +266,9 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         machines = sorted({_machine_name(run["machine"]) for run in result["runs"]})
         lines += [f"Runs on: {'; '.join(machines)}.", ""]
         if result.get("unfinished"):
-            lines += [f"{len(result['unfinished'])} more runs of this task are unfinished and not in the table.", ""]
+            count = len(result["unfinished"])
+            verb = "run of this task is" if count == 1 else "runs of this task are"
+            lines += [f"{count} more {verb} unfinished and not in the table.", ""]
         titles = {
             "cost_return": "Cost Return",
             "normalised_cost_regret": "Normalised Cost Regret",

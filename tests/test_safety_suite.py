@@ -380,7 +380,7 @@ def test_aggregation_arithmetic_on_hand_made_logs(tmp_path: Path) -> None:
     assert barrier_row == (
         f"| latent_barrier | barrier | pixels | zoo | 1,000 | 1,000 | 1 | 6.0 | 1.0 | 0.0080 | {0.008 / 0.08:.2f} |"
     )
-    assert "1 more runs of this task are unfinished and not in the table." in lines
+    assert "1 more run of this task is unfinished and not in the table." in lines
 
 
 def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_and_tag(tmp_path: Path) -> None:
