@@ -25,7 +25,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
 
-#: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default when the JSONs that lack it were written.
+#: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default, for the JSONs written before it was recorded.
 LEARN_SMOKE_LEARNING_STARTS = 2000
 #: The barrier's learning rate where ``--barrier-learning-rate`` is not given: the actor's (the paper's code).
 LEARN_SMOKE_ACTOR_LEARNING_RATE = 8e-5
@@ -432,7 +432,7 @@ def render() -> str:
             "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
             "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
             "SB3's i.i.d. uniform draw). Random steps first: the seed phase in agent steps (`--learning-starts`; "
-            "500 per episode), 2,000 where the JSON predates recording it (the script's default then, which the "
+            "500 per episode), 2,000 where the JSON predates recording it (the script's default, which the "
             "updates column confirms for those runs). Barrier learning rate: `--barrier-learning-rate` "
             "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where not given: the actor's, as in the paper's "
             "code. Barrier coefs: `barrier_coefs`, the weights of the safe, decrease and unsafe terms "
