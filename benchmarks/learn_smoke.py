@@ -86,6 +86,9 @@ def main() -> None:
         help="weight of the barrier's safe and unsafe terms (the first and last of barrier_coefs)",
     )
     parser.add_argument(
+        "--barrier-margin", type=float, default=0.01, help="eta of the barrier's hinge terms (the paper's code: 0.01)"
+    )
+    parser.add_argument(
         "--barrier-learning-rate",
         type=float,
         default=None,
@@ -117,6 +120,7 @@ def main() -> None:
         result.pop("random_behaviour", None)  # rescored below, or dropped with --random-eval-hold 0
         result.setdefault("learning_starts", model.learning_starts)  # saved with the model; older JSONs lack it
         result.setdefault("barrier_learning_rate", model.barrier_learning_rate)
+        result.setdefault("barrier_margin", model.barrier_margin)
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -144,6 +148,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         safety_mode=args.safety_mode,
         cost_pos_weight=args.cost_pos_weight,
         barrier_coefs=(args.barrier_classification_coef, args.barrier_decrease_coef, args.barrier_classification_coef),
+        barrier_margin=args.barrier_margin,
         barrier_learning_rate=args.barrier_learning_rate,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
@@ -168,6 +173,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_decrease_coef": args.barrier_decrease_coef,
         "barrier_classification_coef": args.barrier_classification_coef,
         "barrier_learning_rate": model.barrier_learning_rate,
+        "barrier_margin": model.barrier_margin,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,
