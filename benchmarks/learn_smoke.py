@@ -89,6 +89,9 @@ def main() -> None:
         "--barrier-margin", type=float, default=0.01, help="eta of the barrier's hinge terms (the paper's code: 0.01)"
     )
     parser.add_argument(
+        "--barrier-alpha", type=float, default=0.02, help="alpha of the barrier's decrease term (the paper's code: 0.02)"
+    )
+    parser.add_argument(
         "--barrier-learning-rate",
         type=float,
         default=None,
@@ -121,6 +124,7 @@ def main() -> None:
         result.setdefault("learning_starts", model.learning_starts)  # saved with the model; older JSONs lack it
         result.setdefault("barrier_learning_rate", model.barrier_learning_rate)
         result.setdefault("barrier_margin", model.barrier_margin)
+        result.setdefault("barrier_alpha", model.barrier_alpha)
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -149,6 +153,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         cost_pos_weight=args.cost_pos_weight,
         barrier_coefs=(args.barrier_classification_coef, args.barrier_decrease_coef, args.barrier_classification_coef),
         barrier_margin=args.barrier_margin,
+        barrier_alpha=args.barrier_alpha,
         barrier_learning_rate=args.barrier_learning_rate,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
@@ -174,6 +179,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_classification_coef": args.barrier_classification_coef,
         "barrier_learning_rate": model.barrier_learning_rate,
         "barrier_margin": model.barrier_margin,
+        "barrier_alpha": model.barrier_alpha,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,

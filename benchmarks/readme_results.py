@@ -31,6 +31,8 @@ LEARN_SMOKE_LEARNING_STARTS = 2000
 LEARN_SMOKE_ACTOR_LEARNING_RATE = 8e-5
 #: ``--barrier-margin``'s default (the paper's ``eta``), for the JSONs written before it was recorded.
 LEARN_SMOKE_BARRIER_MARGIN = 0.01
+#: ``--barrier-alpha``'s default (the paper's ``alpha``), likewise.
+LEARN_SMOKE_BARRIER_ALPHA = 0.02
 
 
 def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
@@ -47,6 +49,7 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{_barrier_coefs_cell(result)} | "
             f"{result.get('barrier_learning_rate') or LEARN_SMOKE_ACTOR_LEARNING_RATE:g} | "
             f"{result.get('barrier_margin', LEARN_SMOKE_BARRIER_MARGIN):g} | "
+            f"{result.get('barrier_alpha', LEARN_SMOKE_BARRIER_ALPHA):g} | "
             f"{result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result.get('seed_action_hold', 1)} | {result.get('learning_starts', LEARN_SMOKE_LEARNING_STARTS):,} | "
             f"{costly} / {len(train_costs)} | "
@@ -416,7 +419,7 @@ def render() -> str:
             "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
             "scored on held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | barrier margin | "
+            "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | barrier margin | barrier alpha | "
             "unsafe chunk fraction | seed action hold | "
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
@@ -424,7 +427,7 @@ def render() -> str:
             "agreement with predicted labels | held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -439,7 +442,8 @@ def render() -> str:
             "updates column confirms for those runs). Barrier learning rate: `--barrier-learning-rate` "
             "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where not given: the actor's, as in the paper's "
             "code. Barrier margin: `--barrier-margin`, the hinge terms' `eta` (`barrier_margin`), 0.01 (the paper's "
-            "code) where the JSON predates recording it. Barrier coefs: `barrier_coefs`, the weights of the safe, decrease and unsafe terms "
+            "code) where the JSON predates recording it; barrier alpha: `--barrier-alpha`, the decrease term's "
+            "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier coefs: `barrier_coefs`, the weights of the safe, decrease and unsafe terms "
             "(`--barrier-classification-coef` sets the first and last, `--barrier-decrease-coef` the middle one). "
             "Seed `s (episodes e)`: weights and sampling from seed s, the training env's "
             "episode draws and the seed-phase actions from seed e (`--env-seed`), held-out episodes of seed s. "
