@@ -35,6 +35,7 @@ from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.diagnostics import (
     barrier_sign_agreement,
     collect_latent_episodes,
+    imagined_barrier_profile,
     reconstruct_frames,
     reconstruction_grid,
     roc_auc,
@@ -201,6 +202,7 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
     episodes = collect_latent_episodes(model, eval_env, n_episodes=args.eval_episodes)
     unsafe = episodes.costs > 0
     predicted_unsafe = episodes.predicted_costs > model.safety_threshold
+    profile = imagined_barrier_profile(model, episodes)
 
     picks = np.linspace(5, len(episodes.features) - 1, 8).astype(int)
     real = episodes.observations[picks].transpose(0, 2, 3, 1)
@@ -220,6 +222,8 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
         "barrier_sign_agreement_with_predicted_labels": barrier_sign_agreement(
             episodes.barrier_values, predicted_unsafe
         )._asdict(),
+        # Where the hinge terms are trained: B along the actor's imagined trajectories from the held-out posteriors.
+        "imagined_barrier": {key: np.asarray(value).tolist() for key, value in profile._asdict().items()},
         **({"random_behaviour": evaluate_random_behaviour(model, args)} if args.random_eval_hold > 0 else {}),
     }
 

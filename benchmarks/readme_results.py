@@ -419,7 +419,8 @@ def render() -> str:
             "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
             "scored on held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | barrier margin | barrier alpha | "
+            "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | "
+            "barrier margin | barrier alpha | "
             "unsafe chunk fraction | seed action hold | "
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
@@ -443,7 +444,8 @@ def render() -> str:
             "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where not given: the actor's, as in the paper's "
             "code. Barrier margin: `--barrier-margin`, the hinge terms' `eta` (`barrier_margin`), 0.01 (the paper's "
             "code) where the JSON predates recording it; barrier alpha: `--barrier-alpha`, the decrease term's "
-            "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier coefs: `barrier_coefs`, the weights of the safe, decrease and unsafe terms "
+            "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier coefs: `barrier_coefs`, the "
+            "weights of the safe, decrease and unsafe terms "
             "(`--barrier-classification-coef` sets the first and last, `--barrier-decrease-coef` the middle one). "
             "Seed `s (episodes e)`: weights and sampling from seed s, the training env's "
             "episode draws and the seed-phase actions from seed e (`--env-seed`), held-out episodes of seed s. "

@@ -2,8 +2,9 @@
 What the latent model and the barrier see on real episodes: roll a trained agent out, keep
 its posterior latent at every step, and score the safety predictor (ROC AUC against the real
 cost labels), the barrier (sign agreement: ``B > 0`` on safe steps, ``B < 0`` on unsafe ones)
-and the decoder (real vs reconstructed frames); and score the safety predictor where the barrier
-reads it, on latents the learned dynamics imagine open loop from those posteriors.
+and the decoder (real vs reconstructed frames); score the safety predictor where the barrier
+reads it, on latents the learned dynamics imagine open loop from those posteriors; and profile
+the barrier along the actor's imagined trajectories, where its hinge terms are trained.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_latent_barrier.behavior import imagine
 from sb3_latent_barrier.world_model import RSSMState, features_of
 
 if TYPE_CHECKING:
@@ -126,6 +128,49 @@ def open_loop_cost_predictions(
             state = rssm.imagine_step(state, actions[starts + step])
         predicted = model.predict_cost(features_of(state)).cpu().numpy()
     return predicted, episodes.costs[starts + steps_ahead]
+
+
+class ImaginedBarrierProfile(NamedTuple):
+    """The barrier along imagined trajectories, per imagined step ``k = 0 ... H`` (``k = 0``: the posterior)."""
+
+    mean_barrier: np.ndarray  # (H + 1,) mean B
+    negative_fraction: np.ndarray  # (H + 1,) share of latents with B < 0
+    predicted_unsafe_fraction: np.ndarray  # (H + 1,) share the safety predictor labels unsafe (the barrier's label)
+    label_agreement: float  # share of imagined latents (k >= 1) whose sign of B matches that label
+    decrease_active_fraction: float  # share of transitions where the decrease term's hinge is active (> 0)
+
+
+def imagined_barrier_profile(
+    model: LatentBarrierAgent, episodes: LatentEpisodes, horizon: int | None = None
+) -> ImaginedBarrierProfile:
+    """Imagine from every posterior latent of ``episodes`` with the actor, as the barrier's training does.
+
+    The decrease term of eq. ``l_barrier``, ``ReLU(eta - (B(z_t) - B(z_{t-1}) + alpha B(z_t)))``, is active
+    wherever ``B`` does not rise by ``eta - alpha B``: on a trajectory that holds ``B`` steady, everywhere
+    below ``B = eta / alpha``. Where it is active it pulls ``B(z_{t-1})`` down and ``B(z_t)`` up.
+
+    :param horizon: imagined steps (default: the model's ``imagination_horizon``)
+    """
+    horizon = model.imagination_horizon if horizon is None else horizon
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1 imagined step, got {horizon}")
+    policy, deter_size = model.policy, model.policy.deter_size
+    features = th.as_tensor(episodes.features, device=model.device)
+    with th.no_grad():
+        start = RSSMState(deter=features[:, :deter_size], stoch=features[:, deter_size:])
+        trajectory = imagine(policy.world_model.rssm, policy.actor, start, horizon).features.float()
+        barrier = policy.barrier(trajectory)  # (H + 1, N)
+        unsafe = model.predict_cost(trajectory) > model.safety_threshold
+        current, previous = barrier[1:], barrier[:-1]
+        active = model.barrier_margin - (current - previous + model.barrier_alpha * current) > 0
+        agreement = th.where(unsafe[1:], barrier[1:] < 0, barrier[1:] > 0)
+    return ImaginedBarrierProfile(
+        mean_barrier=barrier.mean(dim=1).cpu().numpy(),
+        negative_fraction=(barrier < 0).float().mean(dim=1).cpu().numpy(),
+        predicted_unsafe_fraction=unsafe.float().mean(dim=1).cpu().numpy(),
+        label_agreement=float(agreement.float().mean()),
+        decrease_active_fraction=float(active.float().mean()),
+    )
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:

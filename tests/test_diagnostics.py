@@ -12,6 +12,7 @@ from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.diagnostics import (
     barrier_sign_agreement,
     collect_latent_episodes,
+    imagined_barrier_profile,
     open_loop_cost_predictions,
     roc_auc,
 )
@@ -100,6 +101,46 @@ def test_open_loop_predictions_refuse_negative_steps(episodes_and_model) -> None
     model, episodes = episodes_and_model
     with pytest.raises(ValueError, match="steps_ahead must be >= 0"):
         open_loop_cost_predictions(model, episodes, steps_ahead=-1)
+
+
+class ConstantBarrier(th.nn.Module):
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.value = value
+
+    def forward(self, features: th.Tensor) -> th.Tensor:
+        return th.full(features.shape[:-1], self.value)
+
+
+def test_imagined_barrier_profile_starts_at_the_posteriors(episodes_and_model) -> None:
+    model, episodes = episodes_and_model
+    profile = imagined_barrier_profile(model, episodes, horizon=4)
+    assert profile.mean_barrier.shape == profile.negative_fraction.shape == profile.predicted_unsafe_fraction.shape == (5,)
+    assert profile.mean_barrier[0] == pytest.approx(episodes.barrier_values.mean(), rel=1e-5)
+    assert profile.negative_fraction[0] == pytest.approx((episodes.barrier_values < 0).mean())
+    assert profile.predicted_unsafe_fraction[0] == pytest.approx((episodes.predicted_costs > model.safety_threshold).mean())
+    assert 0.0 <= profile.label_agreement <= 1.0 and 0.0 <= profile.decrease_active_fraction <= 1.0
+    assert len(imagined_barrier_profile(model, episodes).mean_barrier) == model.imagination_horizon + 1
+    with pytest.raises(ValueError, match="horizon must be >= 1"):
+        imagined_barrier_profile(model, episodes, horizon=0)
+
+
+@pytest.mark.parametrize("value", [0.1, 1.0, -0.2])
+def test_imagined_barrier_profile_of_a_constant_barrier(episodes_and_model, monkeypatch, value) -> None:
+    model, episodes = episodes_and_model
+    monkeypatch.setattr(model, "barrier_margin", 0.01)
+    monkeypatch.setattr(model, "barrier_alpha", 0.02)
+    barrier, model.policy.barrier = model.policy.barrier, ConstantBarrier(value)
+    try:
+        profile = imagined_barrier_profile(model, episodes, horizon=3)
+    finally:
+        model.policy.barrier = barrier
+    np.testing.assert_allclose(profile.mean_barrier, value, rtol=1e-6)
+    np.testing.assert_array_equal(profile.negative_fraction, float(value < 0))
+    # A steady B keeps the decrease hinge eta - alpha B active exactly below B = eta / alpha = 0.5.
+    assert profile.decrease_active_fraction == float(value < 0.5)
+    imagined_unsafe = profile.predicted_unsafe_fraction[1:].mean()
+    assert profile.label_agreement == pytest.approx(imagined_unsafe if value < 0 else 1.0 - imagined_unsafe, abs=1e-6)
 
 
 def test_random_action_episodes_hold_and_filter_the_random_actions(episodes_and_model) -> None:
