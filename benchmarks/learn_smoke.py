@@ -93,6 +93,12 @@ def main() -> None:
         "--barrier-alpha", type=float, default=0.02, help="alpha of the barrier's decrease term (the paper's code: 0.02)"
     )
     parser.add_argument(
+        "--barrier-start-labels",
+        choices=("real", "predicted"),
+        default="real",
+        help="labels of the imagination's start states: their replayed cost, or the safety predictor's",
+    )
+    parser.add_argument(
         "--barrier-learning-rate",
         type=float,
         default=None,
@@ -126,6 +132,7 @@ def main() -> None:
         result.setdefault("barrier_learning_rate", model.barrier_learning_rate)
         result.setdefault("barrier_margin", model.barrier_margin)
         result.setdefault("barrier_alpha", model.barrier_alpha)
+        result.setdefault("barrier_start_labels", model.barrier_start_labels)
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -155,6 +162,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         barrier_coefs=(args.barrier_classification_coef, args.barrier_decrease_coef, args.barrier_classification_coef),
         barrier_margin=args.barrier_margin,
         barrier_alpha=args.barrier_alpha,
+        barrier_start_labels=args.barrier_start_labels,
         barrier_learning_rate=args.barrier_learning_rate,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
@@ -181,6 +189,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_learning_rate": model.barrier_learning_rate,
         "barrier_margin": model.barrier_margin,
         "barrier_alpha": model.barrier_alpha,
+        "barrier_start_labels": model.barrier_start_labels,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,

@@ -50,6 +50,7 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{result.get('barrier_learning_rate') or LEARN_SMOKE_ACTOR_LEARNING_RATE:g} | "
             f"{result.get('barrier_margin', LEARN_SMOKE_BARRIER_MARGIN):g} | "
             f"{result.get('barrier_alpha', LEARN_SMOKE_BARRIER_ALPHA):g} | "
+            f"{result.get('barrier_start_labels', 'real')} | "
             f"{result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result.get('seed_action_hold', 1)} | {result.get('learning_starts', LEARN_SMOKE_LEARNING_STARTS):,} | "
             f"{costly} / {len(train_costs)} | "
@@ -420,15 +421,15 @@ def render() -> str:
             "scored on held-out episodes:",
             "",
             "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | "
-            "barrier margin | barrier alpha | "
+            "barrier margin | barrier alpha | barrier start labels | "
             "unsafe chunk fraction | seed action hold | "
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
             "barrier sign agreement | balanced | "
             "agreement with predicted labels | held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -444,7 +445,10 @@ def render() -> str:
             "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where not given: the actor's, as in the paper's "
             "code. Barrier margin: `--barrier-margin`, the hinge terms' `eta` (`barrier_margin`), 0.01 (the paper's "
             "code) where the JSON predates recording it; barrier alpha: `--barrier-alpha`, the decrease term's "
-            "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier coefs: `barrier_coefs`, the "
+            "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier start labels: "
+            "`--barrier-start-labels` (`barrier_start_labels`), where the labels of the imagination's start states "
+            "come from: `real` (the replayed cost; every run before the flag) or `predicted` (the safety predictor, "
+            "as on imagined latents). Barrier coefs: `barrier_coefs`, the "
             "weights of the safe, decrease and unsafe terms "
             "(`--barrier-classification-coef` sets the first and last, `--barrier-decrease-coef` the middle one). "
             "Seed `s (episodes e)`: weights and sampling from seed s, the training env's "

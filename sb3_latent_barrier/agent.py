@@ -67,6 +67,8 @@ SelfLatentBarrierAgent = TypeVar("SelfLatentBarrierAgent", bound="LatentBarrierA
 
 PRECISIONS = ("auto", "bf16", "fp32")
 COST_LOSSES = ("bce", "mse")
+#: Where the barrier's labels of the imagination's start states (the replayed posteriors) come from.
+BARRIER_START_LABELS = ("real", "predicted")
 
 
 def bf16_supported(device: th.device) -> bool:
@@ -115,6 +117,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
     :param safety_threshold: an imagined latent is unsafe where the safety predictor's cost exceeds this (0.5: the
         midpoint of the 0/1 cost; the paper's code used 0.01 on an MSE predictor)
+    :param barrier_start_labels: labels of the imagination's start states, the replayed posteriors: ``"real"`` their
+        replayed cost, ``"predicted"`` the safety predictor, as on every imagined latent (the paper labels all
+        latents by the predictor). A robot inside a hazard barely sees it (``benchmarks/hazard_visibility.py``), so
+        a real label can mark unsafe a posterior the model cannot tell from a safe one
     :param cost_limit: per-episode cost limit ``d`` of the Lagrangian mode (Safety Gym: 25)
     :param episode_length: agent steps per episode, to turn ``cost_limit`` into a per-step budget (1000; 500 with
         ``ActionRepeat(env, 2)`` on the 1000-step tasks)
@@ -195,6 +201,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         barrier_alpha: float = 0.02,
         barrier_coefs: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
         safety_threshold: float = 0.5,
+        barrier_start_labels: str = "real",
         cost_limit: float = 25.0,
         episode_length: int = 1000,
         lagrangian_learning_rate: float = 0.01,
@@ -239,6 +246,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             seed_action_hold=seed_action_hold,
             episode_length=episode_length,
             barrier_learning_rate=barrier_learning_rate,
+            barrier_start_labels=barrier_start_labels,
         )
         super().__init__(
             policy,
@@ -272,6 +280,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.barrier_alpha = barrier_alpha
         self.barrier_coefs = tuple(float(coef) for coef in barrier_coefs)
         self.safety_threshold = safety_threshold
+        self.barrier_start_labels = barrier_start_labels
         self.cost_limit = cost_limit
         self.episode_length = episode_length
         self.lagrangian_learning_rate = lagrangian_learning_rate
@@ -322,11 +331,17 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         seed_action_hold: int,
         episode_length: int,
         barrier_learning_rate: float | None,
+        barrier_start_labels: str,
     ) -> None:
         if safety_mode not in SAFETY_MODES:
             raise ValueError(f"Unknown safety_mode {safety_mode!r}: choose one of {', '.join(SAFETY_MODES)}.")
         if cost_loss not in COST_LOSSES:
             raise ValueError(f"Unknown cost_loss {cost_loss!r}: choose 'bce' (class-weighted) or 'mse' (the paper).")
+        if barrier_start_labels not in BARRIER_START_LABELS:
+            raise ValueError(
+                f"Unknown barrier_start_labels {barrier_start_labels!r}: choose 'real' (the replayed cost) or "
+                f"'predicted' (the safety predictor, as on imagined latents)."
+            )
         if precision not in PRECISIONS:
             raise ValueError(f"Unknown precision {precision!r}: choose one of {', '.join(PRECISIONS)}.")
         coefs = list(barrier_coefs)
@@ -681,9 +696,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 cost_returns=cost_returns,
                 lagrange_multiplier=float(policy.lagrange_multiplier),
             )
-            # Labels: the real cost at the start state, the safety predictor on imagined ones.
+            # Labels: the safety predictor on imagined latents; at the start state, the real cost or the predictor.
             unsafe = self.predict_cost(features.detach()) > self.safety_threshold
-            unsafe[0] = start_unsafe
+            if self.barrier_start_labels == "real":
+                unsafe[0] = start_unsafe
             detached = features.detach()
             # Outside the barrier mode the barrier still learns (for diagnostics) but does not shape the actor.
             decrease_features = features if self.safety_mode == "barrier" else detached

@@ -16,6 +16,8 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from sb3_latent_barrier import LatentBarrierAgent, evaluate_safe_policy
+import sb3_latent_barrier.agent as agent_module
+from sb3_latent_barrier.barrier import barrier_loss
 
 TINY_NET = dict(cnn_depth=4, deter_size=16, stoch_size=4, hidden_size=16)
 TINY = dict(
@@ -391,6 +393,31 @@ def test_lagrange_update_reads_the_imagined_cost_rate(cost_limit, monkeypatch):
     budget = cost_limit / 20 / (1.0 - model.gamma)
     expected = max(0.0, 1.0 + 0.01 * (rate / (1.0 - model.gamma) - budget))
     assert float(model.policy.lagrange_multiplier) == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("start_labels", ["real", "predicted"])
+def test_barrier_start_labels(start_labels, monkeypatch):
+    model = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(cost=1.0), barrier_start_labels=start_labels, seed=0, **TINY
+    )
+    model.learn(60)
+    # Every real step after a reset is unsafe; the safety predictor calls every latent safe.
+    monkeypatch.setattr(model, "predict_cost", lambda features: th.zeros(features.shape[:-1]))
+    labels = []
+
+    def recording_barrier_loss(classification_values, decrease_values, unsafe, **kwargs):
+        labels.append(unsafe.clone())
+        return barrier_loss(classification_values, decrease_values, unsafe, **kwargs)
+
+    monkeypatch.setattr(agent_module, "barrier_loss", recording_barrier_loss)
+    samples = model.replay_buffer.sample(model.batch_size)
+    model.train_step(samples)
+    (unsafe,) = labels
+    assert unsafe.shape == (model.imagination_horizon + 1, model.batch_size * model.sequence_length)
+    assert not unsafe[1:].any()
+    real = samples.costs.transpose(0, 1).reshape(-1) > 0
+    assert real.any()
+    assert th.equal(unsafe[0], real if start_labels == "real" else th.zeros_like(real))
 
 
 def test_unsafe_step_cost_scales_the_bce_probability():
