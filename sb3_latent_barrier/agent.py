@@ -112,8 +112,12 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param tau: Polyak rate of the slow critic targets per update (0.02, DreamerV3's EMA)
     :param safety_mode: ``"barrier"`` (the paper), ``"lagrangian"`` (cost critic and a Lagrange multiplier, the
         model-based CMDP baseline) or ``"none"`` (Dreamer, the ablation)
-    :param barrier_margin: ``eta`` of eq. ``l_barrier`` (the paper's code: 0.01)
-    :param barrier_alpha: ``alpha`` of eq. ``eq:barrier`` (the paper's code: 0.02)
+    :param barrier_margin: ``eta`` of eq. ``l_barrier`` (the paper's code: 0.01). The hinges push ``B`` only to
+        ``+-eta``: on PointGoal1 (``benchmarks/learn_smoke.py``, 20k env steps, barrier learning rate 1e-3, seeds
+        0-2) the held-out posteriors' mean ``B`` was 0.04-0.08 at 0.01 and 0.28-0.77 at 0.1
+    :param barrier_alpha: ``alpha`` of eq. ``eq:barrier`` (the paper's code: 0.02). On a trajectory that holds ``B``
+        steady the decrease hinge stays active below ``B = eta / alpha`` and pulls each start state's ``B`` down:
+        it was active on 86-93% of imagined transitions in those runs (``eta / alpha`` = 0.5 and 5)
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
     :param safety_threshold: an imagined latent is unsafe where the safety predictor's cost exceeds this (0.5: the
         midpoint of the 0/1 cost; the paper's code used 0.01 on an MSE predictor)
