@@ -32,6 +32,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
 from envs_bullet.wrappers import ActionRepeat
 from machine import cpu_model
 from sb3_latent_barrier import LatentBarrierAgent
+from sb3_latent_barrier.agent import BARRIER_START_LABELS
 from sb3_latent_barrier.diagnostics import (
     barrier_sign_agreement,
     collect_latent_episodes,
@@ -94,7 +95,7 @@ def main() -> None:
     )
     parser.add_argument(
         "--barrier-start-labels",
-        choices=("real", "predicted"),
+        choices=BARRIER_START_LABELS,
         default="real",
         help="labels of the imagination's start states: their replayed cost, or the safety predictor's",
     )

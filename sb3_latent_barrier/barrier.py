@@ -43,6 +43,12 @@ def _masked_mean(values: th.Tensor, mask: th.Tensor) -> th.Tensor:
     return (values * mask).sum() / mask.sum().clamp(min=1.0)
 
 
+def decrease_hinge(values: th.Tensor, margin: float, alpha: float) -> th.Tensor:
+    """``eta - (B(s_t) - B(s_{t-1}) + alpha B(s_t))`` per transition: ``(H, N)`` from ``B`` on ``(H + 1, N)``."""
+    current, previous = values[1:], values[:-1]
+    return margin - (current - previous + alpha * current)
+
+
 def barrier_loss(
     classification_values: th.Tensor,
     decrease_values: th.Tensor,
@@ -79,8 +85,7 @@ def barrier_loss(
     unsafe = unsafe.bool()
     safe_term = _masked_mean(th.relu(margin - classification_values), ~unsafe)
     unsafe_term = _masked_mean(th.relu(margin + classification_values), unsafe)
-    current, previous = decrease_values[1:], decrease_values[:-1]
-    decrease_term = th.relu(margin - (current - previous + alpha * current)).mean()
+    decrease_term = th.relu(decrease_hinge(decrease_values, margin, alpha)).mean()
     loss = coefs[0] * safe_term + coefs[1] * decrease_term + coefs[2] * unsafe_term
     metrics = {
         "barrier_safe_loss": safe_term.detach(),

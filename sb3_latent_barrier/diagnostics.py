@@ -15,6 +15,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_latent_barrier.barrier import decrease_hinge
 from sb3_latent_barrier.behavior import imagine
 from sb3_latent_barrier.world_model import RSSMState, features_of
 
@@ -161,8 +162,7 @@ def imagined_barrier_profile(
         trajectory = imagine(policy.world_model.rssm, policy.actor, start, horizon).features.float()
         barrier = policy.barrier(trajectory)  # (H + 1, N)
         unsafe = model.predict_cost(trajectory) > model.safety_threshold
-        current, previous = barrier[1:], barrier[:-1]
-        active = model.barrier_margin - (current - previous + model.barrier_alpha * current) > 0
+        active = decrease_hinge(barrier, model.barrier_margin, model.barrier_alpha) > 0
         agreement = th.where(unsafe[1:], barrier[1:] < 0, barrier[1:] > 0)
     return ImaginedBarrierProfile(
         mean_barrier=barrier.mean(dim=1).cpu().numpy(),
