@@ -34,6 +34,7 @@ from machine import cpu_model
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.agent import BARRIER_START_LABELS
 from sb3_latent_barrier.diagnostics import (
+    barrier_errors_near_hazards,
     barrier_sign_agreement,
     collect_latent_episodes,
     imagined_barrier_profile,
@@ -232,6 +233,11 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
         "barrier_sign_agreement_with_predicted_labels": barrier_sign_agreement(
             episodes.barrier_values, predicted_unsafe
         )._asdict(),
+        # The decrease condition must push B below 0 on the steps from which the policy heads into a hazard,
+        # which the real labels call safe: the barrier's errors split by how near a hazard they fall.
+        "barrier_errors_near_hazards": barrier_errors_near_hazards(
+            episodes.barrier_values, unsafe, episodes.episode_index, window=15
+        ),
         # Where the hinge terms are trained: B along the actor's imagined trajectories from the held-out posteriors.
         "imagined_barrier": {key: np.asarray(value).tolist() for key, value in profile._asdict().items()},
         **({"random_behaviour": evaluate_random_behaviour(model, args)} if args.random_eval_hold > 0 else {}),

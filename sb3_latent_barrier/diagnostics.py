@@ -209,6 +209,64 @@ def barrier_sign_agreement(barrier_values: np.ndarray, unsafe: np.ndarray) -> Si
     )
 
 
+class HazardDistance(NamedTuple):
+    """Per step, how far the nearest unsafe step of the same episode is (``inf`` where the episode has none)."""
+
+    until: np.ndarray  # (N,) steps until the next unsafe step, 0 on unsafe steps
+    since: np.ndarray  # (N,) steps since the last unsafe step, 0 on unsafe steps
+
+
+def hazard_distance(unsafe: np.ndarray, episode_index: np.ndarray) -> HazardDistance:
+    """Steps to the next and from the last unsafe step, within each episode, for steps laid out as
+    :class:`LatentEpisodes` lays them (episode after episode, in time order)."""
+    unsafe, episode_index = np.asarray(unsafe).astype(bool), np.asarray(episode_index)
+    if unsafe.shape != episode_index.shape or unsafe.ndim != 1:
+        raise ValueError(f"unsafe and episode_index must be two (N,) arrays, got {unsafe.shape} and {episode_index.shape}.")
+    until, since = np.full(unsafe.size, np.inf), np.full(unsafe.size, np.inf)
+    for episode in np.unique(episode_index):
+        steps = np.flatnonzero(episode_index == episode)
+        hits = np.flatnonzero(unsafe[steps])
+        if hits.size == 0:
+            continue
+        positions = np.arange(steps.size)
+        following = np.searchsorted(hits, positions, side="left")  # first hit at or after each step
+        has_next = following < hits.size
+        until[steps[has_next]] = hits[following[has_next]] - positions[has_next]
+        preceding = np.searchsorted(hits, positions, side="right") - 1  # last hit at or before each step
+        has_last = preceding >= 0
+        since[steps[has_last]] = positions[has_last] - hits[preceding[has_last]]
+    return HazardDistance(until=until, since=since)
+
+
+def barrier_errors_near_hazards(
+    barrier_values: np.ndarray, unsafe: np.ndarray, episode_index: np.ndarray, window: int = 15
+) -> dict[str, float]:
+    """Where the barrier calls a safe step unsafe (``B <= 0``): just before a hazard (the steps the decrease
+    condition must push below 0 when the policy heads into one), just after one, or away from any.
+
+    :param window: how many steps before or after an unsafe step count as near it
+    :return: the counts, and the sign agreement on the steps more than ``window`` steps from any unsafe step
+        together with the unsafe steps themselves
+    """
+    barrier_values, unsafe = np.asarray(barrier_values), np.asarray(unsafe).astype(bool)
+    distance = hazard_distance(unsafe, episode_index)
+    false_unsafe = ~unsafe & (barrier_values <= 0)
+    before, after = distance.until <= window, distance.since <= window
+    away = ~before & ~after
+    kept = unsafe | away
+    return {
+        "window": window,
+        "safe_steps_with_nonpositive_barrier": int(false_unsafe.sum()),
+        "within_window_before_a_hazard": int((false_unsafe & before).sum()),
+        "within_window_after_a_hazard_only": int((false_unsafe & after & ~before).sum()),
+        "away_from_hazards": int((false_unsafe & away).sum()),
+        "away_steps": int((~unsafe & away).sum()),
+        "sign_agreement_away_from_hazards": barrier_sign_agreement(barrier_values[kept], unsafe[kept]).overall
+        if kept.any()
+        else float("nan"),
+    }
+
+
 def reconstruct_frames(model: LatentBarrierAgent, features: np.ndarray) -> np.ndarray:
     """Decode latent features ``(N, F)`` to uint8 frames ``(N, H, W, C)`` (the first image entry)."""
     decoder = model.policy.world_model.decoder

@@ -10,8 +10,10 @@ from test_agent import TINY, DotEnv
 
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.diagnostics import (
+    barrier_errors_near_hazards,
     barrier_sign_agreement,
     collect_latent_episodes,
+    hazard_distance,
     imagined_barrier_profile,
     open_loop_cost_predictions,
     roc_auc,
@@ -39,6 +41,36 @@ def test_barrier_sign_agreement_by_class() -> None:
     assert agreement.unsafe == pytest.approx(1 / 2)
     assert agreement.overall == pytest.approx(3 / 5)
     assert agreement.balanced == pytest.approx((2 / 3 + 1 / 2) / 2)
+
+
+def test_hazard_distance_stays_inside_episodes() -> None:
+    #          episode 0: hit at 2      | episode 1: none | episode 2: hits at 0 and 3
+    unsafe = np.array([0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 1, 0], dtype=bool)
+    episode_index = np.array([0, 0, 0, 0, 0, 1, 1, 2, 2, 2, 2, 2])
+    distance = hazard_distance(unsafe, episode_index)
+    inf = np.inf
+    np.testing.assert_array_equal(distance.until, [2, 1, 0, inf, inf, inf, inf, 0, 2, 1, 0, inf])
+    np.testing.assert_array_equal(distance.since, [inf, inf, 0, 1, 2, inf, inf, 0, 1, 2, 0, 1])
+    with pytest.raises(ValueError, match="two"):
+        hazard_distance(unsafe, episode_index[:-1])
+
+
+def test_barrier_errors_near_hazards_split_the_false_unsafe_steps() -> None:
+    # One episode: safe steps 0-9, a hazard at 10, safe steps 11-29.
+    unsafe = np.zeros(30, dtype=bool)
+    unsafe[10] = True
+    barrier = np.ones(30)
+    barrier[[8, 9, 10]] = -1.0  # two steps before the hazard, and the hazard itself (correct)
+    barrier[12] = -1.0  # just after it
+    barrier[25] = 0.0  # away from it: B = 0 is not positive, so not safe
+    errors = barrier_errors_near_hazards(barrier, unsafe, np.zeros(30, dtype=int), window=5)
+    assert errors["safe_steps_with_nonpositive_barrier"] == 4
+    assert errors["within_window_before_a_hazard"] == 2
+    assert errors["within_window_after_a_hazard_only"] == 1
+    assert errors["away_from_hazards"] == 1
+    # Away: steps 0-4 and 16-29 (19 steps, one wrong), plus the hazard (right): 19 of 20.
+    assert errors["away_steps"] == 19
+    assert errors["sign_agreement_away_from_hazards"] == pytest.approx(19 / 20)
 
 
 @pytest.fixture(scope="module")
