@@ -58,11 +58,18 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{_score(result['safety_predictor_auc'])} | "
             f"{_score(agreement['overall'])} | {_score(agreement['balanced'])} | "
             f"{_score(result['barrier_sign_agreement_with_predicted_labels']['overall'])} | "
+            f"{_away_from_hazards_cell(result.get('barrier_errors_near_hazards'))} | "
             f"{result.get('eval_episodes', 4)} | {result['eval_unsafe_steps']} / {result['eval_steps']} | "
             f"{_random_behaviour_cells(result.get('random_behaviour'))} | {result['train_wall_s']:.0f} | "
             f"`{_shown(path)}` |"
         )
     return rows
+
+
+def _away_from_hazards_cell(errors: dict[str, Any] | None) -> str:
+    """Sign agreement on the unsafe steps and the safe steps more than ``window`` steps from any hazard, or a dash
+    where the JSON predates that split."""
+    return "-" if errors is None else _score(errors["sign_agreement_away_from_hazards"])
 
 
 def _barrier_coefs_cell(result: dict[str, Any]) -> str:
@@ -426,10 +433,10 @@ def render() -> str:
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
             "barrier sign agreement | balanced | "
-            "agreement with predicted labels | held-out episodes | unsafe steps | random-action unsafe steps | "
+            "agreement with predicted labels | agreement away from hazards | held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -448,7 +455,11 @@ def render() -> str:
             "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier start labels: "
             "`--barrier-start-labels` (`barrier_start_labels`), where the labels of the imagination's start states "
             "come from: `real` (the replayed cost; every run before the flag) or `predicted` (the safety predictor, "
-            "as on imagined latents). Barrier coefs: `barrier_coefs`, the "
+            "as on imagined latents). Agreement away from hazards: the sign agreement on the unsafe steps and the "
+            "safe steps more than 15 steps from any unsafe step of their episode "
+            "(`diagnostics.barrier_errors_near_hazards`): the decrease condition must push `B` below 0 on the steps "
+            "from which the policy heads into a hazard, which the real labels call safe; a dash where the JSON "
+            "predates that split. Barrier coefs: `barrier_coefs`, the "
             "weights of the safe, decrease and unsafe terms "
             "(`--barrier-classification-coef` sets the first and last, `--barrier-decrease-coef` the middle one). "
             "Seed `s (episodes e)`: weights and sampling from seed s, the training env's "
