@@ -107,6 +107,12 @@ def main() -> None:
         help="the barrier's own learning rate (default: the actor's, 8e-5, as in the paper's code)",
     )
     parser.add_argument(
+        "--barrier-gradient-steps",
+        type=int,
+        default=1,
+        help="barrier steps per update: one with the actor (the paper), the rest refit the barrier alone",
+    )
+    parser.add_argument(
         "--unsafe-chunk-fraction", type=float, default=0.0, help="share of each batch drawn from chunks with a cost"
     )
     parser.add_argument(
@@ -132,6 +138,7 @@ def main() -> None:
         result.pop("random_behaviour", None)  # rescored below, or dropped with --random-eval-hold 0
         result.setdefault("learning_starts", model.learning_starts)  # saved with the model; older JSONs lack it
         result.setdefault("barrier_learning_rate", model.barrier_learning_rate)
+        result.setdefault("barrier_gradient_steps", model.barrier_gradient_steps)
         result.setdefault("barrier_margin", model.barrier_margin)
         result.setdefault("barrier_alpha", model.barrier_alpha)
         result.setdefault("barrier_start_labels", model.barrier_start_labels)
@@ -166,6 +173,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         barrier_alpha=args.barrier_alpha,
         barrier_start_labels=args.barrier_start_labels,
         barrier_learning_rate=args.barrier_learning_rate,
+        barrier_gradient_steps=args.barrier_gradient_steps,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
         policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
@@ -189,6 +197,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_decrease_coef": args.barrier_decrease_coef,
         "barrier_classification_coef": args.barrier_classification_coef,
         "barrier_learning_rate": model.barrier_learning_rate,
+        "barrier_gradient_steps": model.barrier_gradient_steps,
         "barrier_margin": model.barrier_margin,
         "barrier_alpha": model.barrier_alpha,
         "barrier_start_labels": model.barrier_start_labels,

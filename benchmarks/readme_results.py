@@ -48,6 +48,7 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{result.get('cost_pos_weight', 10.0):g} | "
             f"{_barrier_coefs_cell(result)} | "
             f"{result.get('barrier_learning_rate') or LEARN_SMOKE_ACTOR_LEARNING_RATE:g} | "
+            f"{result.get('barrier_gradient_steps', 1)} | "
             f"{result.get('barrier_margin', LEARN_SMOKE_BARRIER_MARGIN):g} | "
             f"{result.get('barrier_alpha', LEARN_SMOKE_BARRIER_ALPHA):g} | "
             f"{result.get('barrier_start_labels', 'real')} | "
@@ -427,16 +428,17 @@ def render() -> str:
             "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
             "scored on held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | "
+            "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | barrier steps | "
             "barrier margin | barrier alpha | barrier start labels | "
             "unsafe chunk fraction | seed action hold | "
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
             "barrier sign agreement | balanced | "
-            "agreement with predicted labels | agreement away from hazards | held-out episodes | unsafe steps | random-action unsafe steps | "
+            "agreement with predicted labels | agreement away from hazards | "
+            "held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -450,7 +452,10 @@ def render() -> str:
             "500 per episode), 2,000 where the JSON predates recording it (the script's default, which the "
             "updates column confirms for those runs). Barrier learning rate: `--barrier-learning-rate` "
             "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where not given: the actor's, as in the paper's "
-            "code. Barrier margin: `--barrier-margin`, the hinge terms' `eta` (`barrier_margin`), 0.01 (the paper's "
+            "code. Barrier steps: `--barrier-gradient-steps` (`barrier_gradient_steps`), the barrier's steps per "
+            "update, the first with the actor and the rest refitting it alone on the same imagined latents; 1 (the "
+            "paper's one pass) where the JSON predates it. "
+            "Barrier margin: `--barrier-margin`, the hinge terms' `eta` (`barrier_margin`), 0.01 (the paper's "
             "code) where the JSON predates recording it; barrier alpha: `--barrier-alpha`, the decrease term's "
             "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier start labels: "
             "`--barrier-start-labels` (`barrier_start_labels`), where the labels of the imagination's start states "

@@ -145,6 +145,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         optimizer), or ``None`` for ``actor_learning_rate`` in one group (the paper's code). The barrier learns only
         from its hinge terms: in 360 updates on PointGoal1 (``benchmarks/learn_smoke.py``, 20k env steps, 3 seeds)
         it agreed with the safety predictor's labels on 0.83-0.96 of held-out steps at 8e-5, 0.91-0.96 at 1e-3
+    :param barrier_gradient_steps: barrier steps per update (1: the paper's one pass with the actor). The first
+        shares the actor's step; each further one refits ``B`` alone on the same imagined latents and labels
+        (detached, so the actor's weights and optimizer moments stay as they are). Its input, the latent, moves
+        with the world model at every update
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
     :param free_nats: KL floor (PlaNet / Dreamer / the paper's code: 3)
@@ -215,6 +219,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         seed_action_hold: int = 1,
         actor_learning_rate: float = 8e-5,
         barrier_learning_rate: float | None = None,
+        barrier_gradient_steps: int = 1,
         critic_learning_rate: float = 8e-5,
         entropy_coef: float = 1e-4,
         free_nats: float = 3.0,
@@ -253,6 +258,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             episode_length=episode_length,
             barrier_learning_rate=barrier_learning_rate,
             barrier_start_labels=barrier_start_labels,
+            barrier_gradient_steps=barrier_gradient_steps,
         )
         super().__init__(
             policy,
@@ -297,6 +303,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self._held_steps: np.ndarray | None = None
         self.actor_learning_rate = actor_learning_rate
         self.barrier_learning_rate = barrier_learning_rate
+        self.barrier_gradient_steps = barrier_gradient_steps
         self.critic_learning_rate = critic_learning_rate
         self.entropy_coef = entropy_coef
         self.free_nats = free_nats
@@ -338,6 +345,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         episode_length: int,
         barrier_learning_rate: float | None,
         barrier_start_labels: str,
+        barrier_gradient_steps: int,
     ) -> None:
         if safety_mode not in SAFETY_MODES:
             raise ValueError(f"Unknown safety_mode {safety_mode!r}: choose one of {', '.join(SAFETY_MODES)}.")
@@ -357,7 +365,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             )
         for name, value in (("sequence_length", sequence_length), ("batch_size", batch_size),
                             ("imagination_horizon", imagination_horizon), ("episode_length", episode_length),
-                            ("seed_action_hold", seed_action_hold)):
+                            ("seed_action_hold", seed_action_hold),
+                            ("barrier_gradient_steps", barrier_gradient_steps)):
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
         if not 0.0 <= gamma < 1.0:
@@ -722,6 +731,20 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         metrics["actor_grad_norm"] = self._optimize(
             policy.actor_optimizer, policy_loss + safety_loss, actor_parameters, metrics
         )
+        barrier_parameters = list(policy.barrier.parameters())
+        for _ in range(self.barrier_gradient_steps - 1):
+            # Only the barrier's parameters get a gradient: the optimizer skips the actor's (their grad is None).
+            with self._autocast():
+                refit_values = policy.barrier(detached)
+                refit_loss, _ = barrier_loss(
+                    refit_values,
+                    refit_values,
+                    unsafe,
+                    margin=self.barrier_margin,
+                    alpha=self.barrier_alpha,
+                    coefs=self.barrier_coefs,
+                )
+            self._optimize(policy.actor_optimizer, refit_loss, barrier_parameters, metrics)
 
         with self._autocast():
             value_loss = critic_loss(policy.critic(detached[:-1]), returns, weights)

@@ -420,6 +420,37 @@ def test_barrier_start_labels(start_labels, monkeypatch):
     assert th.equal(unsafe[0], real if start_labels == "real" else th.zeros_like(real))
 
 
+def test_barrier_gradient_steps_refit_the_barrier_alone(monkeypatch):
+    models = []
+    for steps in (1, 3):
+        tiny = {**TINY, "learning_starts": 1000}  # fill the buffer without training: the two start equal
+        model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_gradient_steps=steps, seed=0, **tiny)
+        model.learn(60)
+        models.append(model)
+    one, three = models
+    for before_one, before_three in zip(one.policy.parameters(), three.policy.parameters(), strict=True):
+        assert th.equal(before_one, before_three)
+    calls = []
+
+    def counting_barrier_loss(*args, **kwargs):
+        calls.append(1)
+        return barrier_loss(*args, **kwargs)
+
+    monkeypatch.setattr(agent_module, "barrier_loss", counting_barrier_loss)
+    samples = one.replay_buffer.sample(one.batch_size)
+    for model in models:
+        th.manual_seed(1)
+        model.train_step(samples)
+    assert len(calls) == 1 + 3
+    barrier_names = {f"barrier.{name}" for name, _ in one.policy.barrier.named_parameters()}
+    after_three = dict(three.policy.named_parameters())
+    for name, parameter in one.policy.named_parameters():
+        if name in barrier_names:
+            assert not th.equal(parameter, after_three[name]), name
+        else:  # the actor, critics and world model take the same step
+            assert th.equal(parameter, after_three[name]), name
+
+
 def test_unsafe_step_cost_scales_the_bce_probability():
     model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), safety_mode="lagrangian", **TINY)
     assert model._unsafe_step_cost(th.tensor([[0.0, 2.0], [1.0, 0.0]])) == pytest.approx(1.5)
