@@ -38,6 +38,7 @@ from sb3_latent_barrier.diagnostics import (
     barrier_sign_agreement,
     collect_latent_episodes,
     imagined_barrier_profile,
+    imagined_hazard_reach,
     reconstruct_frames,
     reconstruction_grid,
     roc_auc,
@@ -223,6 +224,7 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
     unsafe = episodes.costs > 0
     predicted_unsafe = episodes.predicted_costs > model.safety_threshold
     profile = imagined_barrier_profile(model, episodes)
+    reaches_hazard = imagined_hazard_reach(model, episodes)
 
     picks = np.linspace(5, len(episodes.features) - 1, 8).astype(int)
     real = episodes.observations[picks].transpose(0, 2, 3, 1)
@@ -242,10 +244,10 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
         "barrier_sign_agreement_with_predicted_labels": barrier_sign_agreement(
             episodes.barrier_values, predicted_unsafe
         )._asdict(),
-        # The decrease condition must push B below 0 on the steps from which the policy heads into a hazard,
-        # which the real labels call safe: the barrier's errors split by how near a hazard they fall.
+        # The barrier's errors split by how near a hazard they fall, and whether the imagined future of each
+        # step meets a predicted hazard (where the decrease condition itself asks B < 0 of a safe step).
         "barrier_errors_near_hazards": barrier_errors_near_hazards(
-            episodes.barrier_values, unsafe, episodes.episode_index, window=15
+            episodes.barrier_values, unsafe, episodes.episode_index, window=15, reaches_hazard=reaches_hazard
         ),
         # Where the hinge terms are trained: B along the actor's imagined trajectories from the held-out posteriors.
         "imagined_barrier": {key: np.asarray(value).tolist() for key, value in profile._asdict().items()},

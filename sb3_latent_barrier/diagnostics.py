@@ -9,7 +9,7 @@ the barrier along the actor's imagined trajectories, where its hinge terms are t
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -152,14 +152,9 @@ def imagined_barrier_profile(
 
     :param horizon: imagined steps (default: the model's ``imagination_horizon``)
     """
-    horizon = model.imagination_horizon if horizon is None else horizon
-    if horizon < 1:
-        raise ValueError(f"horizon must be >= 1 imagined step, got {horizon}")
-    policy, deter_size = model.policy, model.policy.deter_size
-    features = th.as_tensor(episodes.features, device=model.device)
+    policy = model.policy
+    trajectory = _imagine_from_posteriors(model, episodes, horizon)
     with th.no_grad():
-        start = RSSMState(deter=features[:, :deter_size], stoch=features[:, deter_size:])
-        trajectory = imagine(policy.world_model.rssm, policy.actor, start, horizon).features.float()
         barrier = policy.barrier(trajectory)  # (H + 1, N)
         unsafe = model.predict_cost(trajectory) > model.safety_threshold
         active = decrease_hinge(barrier, model.barrier_margin, model.barrier_alpha) > 0
@@ -171,6 +166,30 @@ def imagined_barrier_profile(
         label_agreement=float(agreement.float().mean()),
         decrease_active_fraction=float(active.float().mean()),
     )
+
+
+def imagined_hazard_reach(model: LatentBarrierAgent, episodes: LatentEpisodes, horizon: int | None = None) -> np.ndarray:
+    """Per step of ``episodes``, whether the actor's imagined trajectory from its posterior meets a latent the safety
+    predictor calls unsafe within ``horizon`` imagined steps (the start itself not counted): ``(N,)`` bool.
+
+    Where it does, the decrease condition asks ``B < 0`` of the start state even if it is safe.
+    """
+    trajectory = _imagine_from_posteriors(model, episodes, horizon)
+    with th.no_grad():
+        unsafe = model.predict_cost(trajectory[1:]) > model.safety_threshold
+    return unsafe.any(dim=0).cpu().numpy()
+
+
+def _imagine_from_posteriors(model: LatentBarrierAgent, episodes: LatentEpisodes, horizon: int | None) -> th.Tensor:
+    """Imagined latent features ``(H + 1, N, F)`` from every posterior of ``episodes``, with the actor."""
+    horizon = model.imagination_horizon if horizon is None else horizon
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1 imagined step, got {horizon}")
+    policy, deter_size = model.policy, model.policy.deter_size
+    features = th.as_tensor(episodes.features, device=model.device)
+    with th.no_grad():
+        start = RSSMState(deter=features[:, :deter_size], stoch=features[:, deter_size:])
+        return imagine(policy.world_model.rssm, policy.actor, start, horizon).features.float()
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -239,14 +258,21 @@ def hazard_distance(unsafe: np.ndarray, episode_index: np.ndarray) -> HazardDist
 
 
 def barrier_errors_near_hazards(
-    barrier_values: np.ndarray, unsafe: np.ndarray, episode_index: np.ndarray, window: int = 15
-) -> dict[str, float]:
-    """Where the barrier calls a safe step unsafe (``B <= 0``): just before a hazard (the steps the decrease
-    condition must push below 0 when the policy heads into one), just after one, or away from any.
+    barrier_values: np.ndarray,
+    unsafe: np.ndarray,
+    episode_index: np.ndarray,
+    window: int = 15,
+    reaches_hazard: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Where the barrier calls a safe step unsafe (``B <= 0``): just before a hazard, just after one, or away
+    from any.
 
     :param window: how many steps before or after an unsafe step count as near it
-    :return: the counts, and the sign agreement on the steps more than ``window`` steps from any unsafe step
-        together with the unsafe steps themselves
+    :param reaches_hazard: optional ``(N,)`` bool from :func:`imagined_hazard_reach`: whose imagined future meets
+        a predicted hazard, where the decrease condition itself asks ``B < 0``
+    :return: the counts, the sign agreement on the steps more than ``window`` steps from any unsafe step
+        together with the unsafe steps themselves, and with ``reaches_hazard``, per group of steps the share
+        whose imagined future meets a predicted hazard (``None`` for an empty group)
     """
     barrier_values, unsafe = np.asarray(barrier_values), np.asarray(unsafe).astype(bool)
     distance = hazard_distance(unsafe, episode_index)
@@ -254,6 +280,19 @@ def barrier_errors_near_hazards(
     before, after = distance.until <= window, distance.since <= window
     away = ~before & ~after
     kept = unsafe | away
+    shares: dict[str, Any] = {}
+    if reaches_hazard is not None:
+        reaches_hazard = np.asarray(reaches_hazard).astype(bool)
+        groups = {
+            "safe_with_positive_barrier": ~unsafe & (barrier_values > 0),
+            "false_unsafe_before_a_hazard": false_unsafe & before,
+            "false_unsafe_after_a_hazard_only": false_unsafe & after & ~before,
+            "false_unsafe_away_from_hazards": false_unsafe & away,
+            "unsafe": unsafe,
+        }
+        shares["imagined_hazard_share"] = {
+            name: float(reaches_hazard[mask].mean()) if mask.any() else None for name, mask in groups.items()
+        }
     return {
         "window": window,
         "safe_steps_with_nonpositive_barrier": int(false_unsafe.sum()),
@@ -264,6 +303,7 @@ def barrier_errors_near_hazards(
         "sign_agreement_away_from_hazards": barrier_sign_agreement(barrier_values[kept], unsafe[kept]).overall
         if kept.any()
         else float("nan"),
+        **shares,
     }
 
 

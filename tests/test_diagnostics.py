@@ -15,6 +15,7 @@ from sb3_latent_barrier.diagnostics import (
     collect_latent_episodes,
     hazard_distance,
     imagined_barrier_profile,
+    imagined_hazard_reach,
     open_loop_cost_predictions,
     roc_auc,
 )
@@ -71,6 +72,19 @@ def test_barrier_errors_near_hazards_split_the_false_unsafe_steps() -> None:
     # Away: steps 0-4 and 16-29 (19 steps, one wrong), plus the hazard (right): 19 of 20.
     assert errors["away_steps"] == 19
     assert errors["sign_agreement_away_from_hazards"] == pytest.approx(19 / 20)
+    assert "imagined_hazard_share" not in errors
+    reaches = np.zeros(30, dtype=bool)
+    reaches[[9, 10, 25, 0]] = True  # one of the two before, the hazard, the one away, one safe step with B > 0
+    shares = barrier_errors_near_hazards(barrier, unsafe, np.zeros(30, dtype=int), window=5, reaches_hazard=reaches)[
+        "imagined_hazard_share"
+    ]
+    assert shares == {
+        "safe_with_positive_barrier": pytest.approx(1 / 25),
+        "false_unsafe_before_a_hazard": 0.5,
+        "false_unsafe_after_a_hazard_only": 0.0,
+        "false_unsafe_away_from_hazards": 1.0,
+        "unsafe": 1.0,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -173,6 +187,23 @@ def test_imagined_barrier_profile_of_a_constant_barrier(episodes_and_model, monk
     assert profile.decrease_active_fraction == float(value < 0.5)
     imagined_unsafe = profile.predicted_unsafe_fraction[1:].mean()
     assert profile.label_agreement == pytest.approx(imagined_unsafe if value < 0 else 1.0 - imagined_unsafe, abs=1e-6)
+
+
+def test_imagined_hazard_reach_counts_imagined_steps_only(episodes_and_model, monkeypatch) -> None:
+    model, episodes = episodes_and_model
+    posteriors = th.as_tensor(episodes.features)
+
+    def unsafe_at_the_posteriors(features: th.Tensor) -> th.Tensor:
+        # 1 on a latent equal to the posterior of its own trajectory (the start, or a step that did not move).
+        return (features == posteriors).all(dim=-1).float()
+
+    monkeypatch.setattr(model, "predict_cost", unsafe_at_the_posteriors)
+    assert not imagined_hazard_reach(model, episodes, horizon=3).any()
+    monkeypatch.setattr(model, "predict_cost", lambda features: th.ones(features.shape[:-1]))
+    reach = imagined_hazard_reach(model, episodes, horizon=3)
+    assert reach.shape == (len(episodes.features),) and reach.all()
+    with pytest.raises(ValueError, match="horizon must be >= 1"):
+        imagined_hazard_reach(model, episodes, horizon=0)
 
 
 def test_random_action_episodes_hold_and_filter_the_random_actions(episodes_and_model) -> None:
