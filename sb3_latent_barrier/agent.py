@@ -147,8 +147,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         it agreed with the safety predictor's labels on 0.83-0.96 of held-out steps at 8e-5, 0.91-0.96 at 1e-3
     :param barrier_gradient_steps: barrier steps per update (1: the paper's one pass with the actor). The first
         shares the actor's step; each further one refits ``B`` alone on the same imagined latents and labels
-        (detached, so the actor's weights and optimizer moments stay as they are). Its input, the latent, moves
-        with the world model at every update
+        (detached, so the actor's weights and optimizer moments stay as they are). In ``benchmarks/learn_smoke.py``
+        (margin 0.1, alpha 0.2, barrier learning rate 1e-3) 5 steps raised the barrier's agreement with its own
+        labels on imagined latents on seeds 3 and 4 from 0.81 / 0.83 to 0.87 / 0.93; both scores reached 0.9 on the
+        same 4 of 6 seeds as with 1
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
     :param free_nats: KL floor (PlaNet / Dreamer / the paper's code: 3)
