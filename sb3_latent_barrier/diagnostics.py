@@ -3,8 +3,10 @@ What the latent model and the barrier see on real episodes: roll a trained agent
 its posterior latent at every step, and score the safety predictor (ROC AUC against the real
 cost labels), the barrier (sign agreement: ``B > 0`` on safe steps, ``B < 0`` on unsafe ones)
 and the decoder (real vs reconstructed frames); score the safety predictor where the barrier
-reads it, on latents the learned dynamics imagine open loop from those posteriors; and profile
-the barrier along the actor's imagined trajectories, where its hinge terms are trained.
+reads it, on latents the learned dynamics imagine open loop from those posteriors; profile
+the barrier along the actor's imagined trajectories, where its hinge terms are trained; and
+split the barrier's errors by how near a hazard they fall and whether the imagination from
+them meets one.
 """
 
 from __future__ import annotations
