@@ -13,6 +13,7 @@ through the RSSM, carrying ``(h, z, previous action)`` per env, and adds explora
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import pathlib
@@ -720,14 +721,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             detached = features.detach()
             # Outside the barrier mode the barrier still learns (for diagnostics) but does not shape the actor.
             decrease_features = features if self.safety_mode == "barrier" else detached
-            safety_loss, barrier_metrics = barrier_loss(
-                policy.barrier(detached),
-                policy.barrier(decrease_features),
-                unsafe,
-                margin=self.barrier_margin,
-                alpha=self.barrier_alpha,
-                coefs=self.barrier_coefs,
+            hinged = functools.partial(
+                barrier_loss, margin=self.barrier_margin, alpha=self.barrier_alpha, coefs=self.barrier_coefs
             )
+            safety_loss, barrier_metrics = hinged(policy.barrier(detached), policy.barrier(decrease_features), unsafe)
         metrics.update(barrier_metrics)
         actor_parameters = [*policy.actor.parameters(), *policy.barrier.parameters()]
         metrics["actor_grad_norm"] = self._optimize(
@@ -738,14 +735,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             # Only the barrier's parameters get a gradient: the optimizer skips the actor's (their grad is None).
             with self._autocast():
                 refit_values = policy.barrier(detached)
-                refit_loss, _ = barrier_loss(
-                    refit_values,
-                    refit_values,
-                    unsafe,
-                    margin=self.barrier_margin,
-                    alpha=self.barrier_alpha,
-                    coefs=self.barrier_coefs,
-                )
+                refit_loss, _ = hinged(refit_values, refit_values, unsafe)
             self._optimize(policy.actor_optimizer, refit_loss, barrier_parameters, metrics)
 
         with self._autocast():
