@@ -12,7 +12,11 @@ deter 200, stoch 30, hidden 200, CNN depth 32, so embedding 1024; ``default``: t
 - ``s_per_update_fp32``: the same with ``precision="fp32"``;
 - ``policy_step_ms``: one env step of inference at batch 1 (``policy.step``: encode + RSSM + actor, no_grad),
   the median over ``--policy-steps`` calls;
-- ``replay_bytes_per_step``: ``model.replay_buffer.bytes_per_step``.
+- ``replay_bytes_per_step``: ``model.replay_buffer.bytes_per_step``;
+- ``minor_page_faults_per_update`` and ``kernel_s_per_update``: the process's minor page faults and system CPU
+  seconds (``getrusage``) over the timed default-precision updates, per update. The agent keeps freed memory in
+  the process (``retain_cpu_memory=True``); ``--default-allocator`` builds it with ``retain_cpu_memory=False``
+  to show what glibc's default costs.
 
 Once per run: ``peak_bf16_matmul_gflops`` / ``peak_fp32_matmul_gflops`` (2048^3 matmuls, median of a few), and
 ``learn_env_steps_per_s``: the whole ``learn()`` loop on ``SafetyBullet/PointGoal1-v0`` (action repeat 2, package
@@ -38,6 +42,7 @@ import json
 import math
 import os
 import platform
+import resource
 import statistics
 import sys
 import time
@@ -259,17 +264,21 @@ def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> d
     :param args: the command line
     :return: the size's JSON entry
     """
-    model = build_agent(ImageEnv(), size, "auto", args.seed, device=args.device)
+    retain = not args.default_allocator
+    model = build_agent(ImageEnv(), size, "auto", args.seed, device=args.device, retain_cpu_memory=retain)
     samples = synthetic_samples(size["batch_size"], size["sequence_length"], 2, model.device, seed=args.seed)
     gflop = count_update_gflop(model, samples)  # the first warm-up update
+    usage_before = resource.getrusage(resource.RUSAGE_SELF)
     times = time_updates(model, samples, max(args.warmup - 1, 0), args.repeats)
+    usage_after = resource.getrusage(resource.RUSAGE_SELF)
+    updates = max(args.warmup - 1, 0) + args.repeats
     if args.profile is not None and name == args.size_names[0]:
         write_profile(model, samples, args.profile)
     policy_step_ms = time_policy_step(model, args.policy_steps)
     bytes_per_step = model.replay_buffer.bytes_per_step
     use_bf16 = bool(model.use_bf16)
     del model
-    model_fp32 = build_agent(ImageEnv(), size, "fp32", args.seed, device=args.device)
+    model_fp32 = build_agent(ImageEnv(), size, "fp32", args.seed, device=args.device, retain_cpu_memory=retain)
     times_fp32 = time_updates(model_fp32, samples, args.warmup, args.repeats)
     del model_fp32
     s_per_update, s_per_update_fp32 = statistics.median(times), statistics.median(times_fp32)
@@ -288,6 +297,9 @@ def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> d
         "achieved_gflops_fp32": gflop / s_per_update_fp32,
         "policy_step_ms": policy_step_ms,
         "replay_bytes_per_step": bytes_per_step,
+        "retain_cpu_memory": retain,
+        "minor_page_faults_per_update": (usage_after.ru_minflt - usage_before.ru_minflt) / updates,
+        "kernel_s_per_update": (usage_after.ru_stime - usage_before.ru_stime) / updates,
         "reference": REFERENCE,
         "speedup_vs_reference": REFERENCE["s_per_update"] / s_per_update,
         "speedup_fp32_vs_reference": REFERENCE["s_per_update"] / s_per_update_fp32,
@@ -314,6 +326,7 @@ def measure_learn(size: dict[str, Any], args: argparse.Namespace) -> dict[str, A
         learning_starts=learning_starts,
         train_freq=args.train_freq,
         gradient_steps=args.gradient_steps,
+        retain_cpu_memory=not args.default_allocator,
     )
     model.learn(learning_starts)  # random actions, no update: fills the buffer
     updates_before = model._n_updates
@@ -382,6 +395,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--profile", type=Path, default=None,
                         help="also profile one update of the first size (torch.profiler) and write the table here")
     parser.add_argument("--tiny", action="store_true", help="batch 2 x 8, tiny nets, 1 repeat: for the tests")
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="build the agents with retain_cpu_memory=False (glibc's default allocator behaviour)")
     args = parser.parse_args(argv)
     defaults = {"repeats": 1, "warmup": 1, "learn_steps": 10, "train_freq": 5, "gradient_steps": 1}
     for key, value in defaults.items():
@@ -426,7 +441,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "tiny": args.tiny,
         **{key: headline[key] for key in (
             "s_per_update", "s_per_update_fp32", "gflop_per_update", "achieved_gflops", "policy_step_ms",
-            "replay_bytes_per_step",
+            "replay_bytes_per_step", "minor_page_faults_per_update", "kernel_s_per_update",
         )},
         **peaks,
         "achieved_over_peak_bf16": headline["achieved_gflops"] / peaks["peak_bf16_matmul_gflops"],

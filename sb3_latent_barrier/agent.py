@@ -58,6 +58,7 @@ from sb3_latent_barrier.behavior import (
     trajectory_weights,
 )
 from sb3_latent_barrier.buffers import SequenceReplayBuffer, SequenceSamples
+from sb3_latent_barrier.cpu_memory import retain_freed_memory
 from sb3_latent_barrier.files import atomic_path
 from sb3_latent_barrier.policies import CnnPolicy, LatentBarrierPolicy, LatentState, MlpPolicy, MultiInputPolicy
 from sb3_latent_barrier.resume import ResetStateRecorder, capture_rng_states, restore_env_rng_states, restore_rng_states
@@ -172,6 +173,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         about 80 s of compiling (its three groups' cold compiles; ``benchmarks/results/compile_speed.json``), so it
         pays on long runs only. Each new batch shape compiles again; torch.compile keeps 8 versions of a function
         per process, so build one compiled agent per process
+    :param retain_cpu_memory: on a CPU device, keep the memory the process frees instead of handing large blocks back
+        to the kernel (:func:`~sb3_latent_barrier.cpu_memory.retain_freed_memory`, process-wide, glibc only), so the
+        update's image-sized tensors reuse resident pages instead of page-faulting fresh ones at every update;
+        values are unchanged and the process keeps its peak memory until it exits
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
     :param replay_buffer_class: defaults to :class:`~sb3_latent_barrier.buffers.SequenceReplayBuffer`
     :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor), e.g.
@@ -235,6 +240,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         skip_nonfinite_updates: bool = False,
         precision: str = "auto",
         torch_compile: bool = False,
+        retain_cpu_memory: bool = True,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -320,6 +326,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.skipped_updates = 0
         self.precision = precision
         self.torch_compile = bool(torch_compile)
+        self.retain_cpu_memory = bool(retain_cpu_memory)
         # (owner, attribute, compiled callable) installed during updates when torch_compile; built at the first one.
         self._compiled_functions: list[tuple[th.nn.Module, str, Any]] | None = None
         self.cost_tracker = CostTracker(max_episodes=stats_window_size)
@@ -398,6 +405,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         }
         super()._setup_model()
         self.use_bf16 = self.precision == "bf16" or (self.precision == "auto" and bf16_supported(self.device))
+        if self.retain_cpu_memory and self.device.type == "cpu":
+            retain_freed_memory()
         if self.torch_compile and self.device.type == "cpu":
             compiler = os.environ.get("CXX", "g++")
             if shutil.which(compiler) is None:

@@ -68,6 +68,8 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
         results["achieved_over_peak_bf16"], results["achieved_gflops"] / results["peak_bf16_matmul_gflops"], rel_tol=1e-9
     )
     assert results["tiny"] is True
+    for key in ("minor_page_faults_per_update", "kernel_s_per_update"):
+        assert math.isfinite(results[key]) and results[key] >= 0, (key, results[key])
     assert set(results["sizes"]) == {"reference", "default"}
     assert results["headline_size"] == "reference"
 
@@ -84,6 +86,7 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
         assert math.isclose(entry["gflop_over_reference"], entry["gflop_per_update"] / 564.0, rel_tol=1e-9)
         assert entry["s_per_update"] == sorted(entry["s_per_update_all"])[len(entry["s_per_update_all"]) // 2]
         assert entry["config"]["batch_size"] == 2 and entry["config"]["sequence_length"] == 8
+        assert entry["retain_cpu_memory"] is True
     # The longer horizon of the reference sizes is more work on the same nets and batch.
     assert results["sizes"]["reference"]["gflop_per_update"] > results["sizes"]["default"]["gflop_per_update"]
     for key in ("s_per_update", "gflop_per_update", "policy_step_ms"):
