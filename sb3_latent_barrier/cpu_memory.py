@@ -3,9 +3,10 @@ Process-wide allocator setting for fast CPU updates.
 
 An update at batch 32 x 50 allocates and frees dozens of image-sized tensors (40-200 MB each) per step. glibc
 serves every block above its mmap threshold (32 MiB at most) with a fresh ``mmap`` and returns it to the kernel
-on ``free``, so each such tensor comes back as zeroed pages that fault in one by one: at the reference size
-(``benchmarks/update_throughput.py``) that was about 0.5 million minor page faults and 1.0 s of kernel time per
-update on one thread. :func:`retain_freed_memory` keeps the freed memory in the process instead.
+on ``free``, so each such tensor comes back as zeroed pages that fault in one by one. At the reference size on a
+2-core AMX CPU (``benchmarks/update_throughput.py --threads 2``) that was 374k minor page faults and 1.5 s of
+kernel time per update, 37k and 0.7 s with :func:`retain_freed_memory`, which keeps the freed memory in the
+process instead (``benchmarks/results/update_throughput_default_allocator.json`` and ``update_throughput.json``).
 """
 
 from __future__ import annotations
