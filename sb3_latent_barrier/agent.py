@@ -176,7 +176,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param retain_cpu_memory: on a CPU device, keep the memory the process frees instead of handing large blocks back
         to the kernel (:func:`~sb3_latent_barrier.cpu_memory.retain_freed_memory`, process-wide, glibc only), so the
         update's image-sized tensors reuse resident pages instead of page-faulting fresh ones at every update;
-        values are unchanged and the process keeps its peak memory until it exits
+        values are unchanged, and the process's resident memory stays near its peak (up to 2 GiB of freed memory
+        at the heap's top is kept) instead of falling back between updates
     :param action_noise: extra SB3 action noise on top of ``exploration_noise`` (usually ``None``)
     :param replay_buffer_class: defaults to :class:`~sb3_latent_barrier.buffers.SequenceReplayBuffer`
     :param replay_buffer_kwargs: extra buffer arguments (``sequence_length`` is set from this constructor), e.g.

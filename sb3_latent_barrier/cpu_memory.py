@@ -29,8 +29,9 @@ def retain_freed_memory() -> bool:
 
     Sets ``mallopt(M_MMAP_MAX, 0)`` (large blocks come from the heap, not from one ``mmap`` each) and
     ``mallopt(M_TRIM_THRESHOLD, 2**31 - 1)`` (free memory at the heap's top stays mapped up to 2 GiB). Values
-    computed are unchanged; the process holds on to its peak heap until it exits, and glibc still falls back to
-    ``mmap`` where the heap cannot grow. The setting is process-wide and applied once.
+    computed are unchanged; the process's resident memory stays near its peak instead of falling back between
+    updates, and glibc still falls back to ``mmap`` where the heap cannot grow. The setting is process-wide and
+    applied once.
 
     :return: whether the setting is in force: ``False`` where the C library is not glibc (macOS, Windows, musl)
     """
