@@ -268,10 +268,11 @@ def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> d
     model = build_agent(ImageEnv(), size, "auto", args.seed, device=args.device, retain_cpu_memory=retain)
     samples = synthetic_samples(size["batch_size"], size["sequence_length"], 2, model.device, seed=args.seed)
     gflop = count_update_gflop(model, samples)  # the first warm-up update
+    warmup = max(args.warmup - 1, 0)
     usage_before = resource.getrusage(resource.RUSAGE_SELF)
-    times = time_updates(model, samples, max(args.warmup - 1, 0), args.repeats)
+    times = time_updates(model, samples, warmup, args.repeats)
     usage_after = resource.getrusage(resource.RUSAGE_SELF)
-    updates = max(args.warmup - 1, 0) + args.repeats
+    updates = warmup + args.repeats
     if args.profile is not None and name == args.size_names[0]:
         write_profile(model, samples, args.profile)
     policy_step_ms = time_policy_step(model, args.policy_steps)
