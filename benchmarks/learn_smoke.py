@@ -114,6 +114,11 @@ def main() -> None:
         help="barrier steps per update: one with the actor (the paper), the rest refit the barrier alone",
     )
     parser.add_argument(
+        "--barrier-detach-start",
+        action="store_true",
+        help="the decrease term leaves the barrier at the start states (the replayed posteriors) to the labels",
+    )
+    parser.add_argument(
         "--unsafe-chunk-fraction", type=float, default=0.0, help="share of each batch drawn from chunks with a cost"
     )
     parser.add_argument(
@@ -143,6 +148,7 @@ def main() -> None:
         result.setdefault("barrier_margin", model.barrier_margin)
         result.setdefault("barrier_alpha", model.barrier_alpha)
         result.setdefault("barrier_start_labels", model.barrier_start_labels)
+        result.setdefault("barrier_detach_start", model.barrier_detach_start)
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -175,6 +181,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         barrier_start_labels=args.barrier_start_labels,
         barrier_learning_rate=args.barrier_learning_rate,
         barrier_gradient_steps=args.barrier_gradient_steps,
+        barrier_detach_start=args.barrier_detach_start,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
         policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
@@ -202,6 +209,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_margin": model.barrier_margin,
         "barrier_alpha": model.barrier_alpha,
         "barrier_start_labels": model.barrier_start_labels,
+        "barrier_detach_start": model.barrier_detach_start,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,

@@ -52,6 +52,7 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{result.get('barrier_margin', LEARN_SMOKE_BARRIER_MARGIN):g} | "
             f"{result.get('barrier_alpha', LEARN_SMOKE_BARRIER_ALPHA):g} | "
             f"{result.get('barrier_start_labels', 'real')} | "
+            f"{'detached' if result.get('barrier_detach_start', False) else 'trained'} | "
             f"{result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result.get('seed_action_hold', 1)} | {result.get('learning_starts', LEARN_SMOKE_LEARNING_STARTS):,} | "
             f"{costly} / {len(train_costs)} | "
@@ -429,7 +430,7 @@ def render() -> str:
             "scored on held-out episodes:",
             "",
             "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | barrier steps | "
-            "barrier margin | barrier alpha | barrier start labels | "
+            "barrier margin | barrier alpha | barrier start labels | start states in the decrease term | "
             "unsafe chunk fraction | seed action hold | "
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
@@ -437,7 +438,7 @@ def render() -> str:
             "agreement with predicted labels | agreement away from hazards | "
             "held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | "
             "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
@@ -460,7 +461,9 @@ def render() -> str:
             "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier start labels: "
             "`--barrier-start-labels` (`barrier_start_labels`), where the labels of the imagination's start states "
             "come from: `real` (the replayed cost; every run before the flag) or `predicted` (the safety predictor, "
-            "as on imagined latents). Agreement away from hazards: the sign agreement on the unsafe steps and the "
+            "as on imagined latents). Start states in the decrease term: `--barrier-detach-start` "
+            "(`barrier_detach_start`) leaves `B` at the start states to the safe and unsafe terms (`detached`); "
+            "`trained` (the paper) where not given. Agreement away from hazards: the sign agreement on the unsafe steps and the "
             "safe steps more than 15 steps from any unsafe step of their episode "
             "(`diagnostics.barrier_errors_near_hazards`): the decrease condition must push `B` below 0 on the steps "
             "from which the policy heads into a hazard, which the real labels call safe; a dash where the JSON "

@@ -153,6 +153,12 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         (margin 0.1, alpha 0.2, barrier learning rate 1e-3) 5 steps raised the barrier's agreement with its own
         labels on imagined latents on seeds 3 and 4 from 0.81 / 0.83 to 0.87 / 0.93; both scores reached 0.9 on the
         same 4 of 6 seeds as with 1
+    :param barrier_detach_start: ``False`` (the paper): the decrease term trains ``B`` at every latent of the
+        imagined trajectories. ``True``: it leaves ``B`` at the start states (the replayed posteriors) to the
+        safe and unsafe terms; the term's gradient still trains ``B`` on the imagined latents and reaches the
+        actor. Each start state appears in the decrease term only as ``s_{t-1}``, so there the term pulls ``B``
+        down by ``1 / (H N)`` per start state whenever it is active, while the safe term pushes it up by about
+        ``1 / ((H + 1) N)`` and only below ``eta``: a safe posterior's ``B`` can be pulled below zero
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
     :param free_nats: KL floor (PlaNet / Dreamer / the paper's code: 3)
@@ -229,6 +235,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         actor_learning_rate: float = 8e-5,
         barrier_learning_rate: float | None = None,
         barrier_gradient_steps: int = 1,
+        barrier_detach_start: bool = False,
         critic_learning_rate: float = 8e-5,
         entropy_coef: float = 1e-4,
         free_nats: float = 3.0,
@@ -314,6 +321,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.actor_learning_rate = actor_learning_rate
         self.barrier_learning_rate = barrier_learning_rate
         self.barrier_gradient_steps = barrier_gradient_steps
+        self.barrier_detach_start = bool(barrier_detach_start)
         self.critic_learning_rate = critic_learning_rate
         self.entropy_coef = entropy_coef
         self.free_nats = free_nats
@@ -694,6 +702,12 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         polyak_update(self.policy.cost_critic.parameters(), self.policy.cost_critic_target.parameters(), self.tau)
         return metrics
 
+    def _detach_start(self, values: th.Tensor) -> th.Tensor:
+        """``B`` on ``(H + 1, N)`` latents, with the start states' row detached where ``barrier_detach_start``."""
+        if not self.barrier_detach_start:
+            return values
+        return th.cat([values[:1].detach(), values[1:]])
+
     def _train_behavior(self, observed: ObserveOutput, costs: th.Tensor) -> dict[str, th.Tensor]:
         """Imagine from every posterior state, then the actor + barrier step and the critic step (eq. ``l_policy``)."""
         policy, world_model = self.policy, self.policy.world_model
@@ -734,7 +748,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             hinged = functools.partial(
                 barrier_loss, margin=self.barrier_margin, alpha=self.barrier_alpha, coefs=self.barrier_coefs
             )
-            safety_loss, barrier_metrics = hinged(policy.barrier(detached), policy.barrier(decrease_features), unsafe)
+            decrease_values = self._detach_start(policy.barrier(decrease_features))
+            safety_loss, barrier_metrics = hinged(policy.barrier(detached), decrease_values, unsafe)
         metrics.update(barrier_metrics)
         actor_parameters = [*policy.actor.parameters(), *policy.barrier.parameters()]
         metrics["actor_grad_norm"] = self._optimize(
@@ -745,7 +760,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             # Only the barrier's parameters get a gradient: the optimizer skips the actor's (their grad is None).
             with self._autocast():
                 refit_values = policy.barrier(detached)
-                refit_loss, _ = hinged(refit_values, refit_values, unsafe)
+                refit_loss, _ = hinged(refit_values, self._detach_start(refit_values), unsafe)
             self._optimize(policy.actor_optimizer, refit_loss, barrier_parameters, metrics)
 
         with self._autocast():

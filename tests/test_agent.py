@@ -451,6 +451,37 @@ def test_barrier_gradient_steps_refit_the_barrier_alone(monkeypatch):
             assert th.equal(parameter, after_three[name]), name
 
 
+@pytest.mark.parametrize("detach_start", [False, True])
+def test_barrier_detach_start_leaves_the_start_states_to_the_labels(detach_start, monkeypatch):
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_detach_start=detach_start, seed=0, **TINY)
+    model.learn(60)
+    barrier_parameters = list(model.policy.barrier.parameters())
+    actor_parameters = list(model.policy.actor.parameters())
+
+    def grad_norm(output: th.Tensor, parameters: list[th.nn.Parameter]) -> float:
+        grads = th.autograd.grad(output, parameters, retain_graph=True, allow_unused=True)
+        return sum(float(grad.norm()) for grad in grads if grad is not None)
+
+    norms = []
+
+    def recording_barrier_loss(classification_values, decrease_values, unsafe, **kwargs):
+        norms.append((
+            grad_norm(decrease_values[0].sum(), barrier_parameters),
+            grad_norm(decrease_values[1:].sum(), barrier_parameters),
+            grad_norm(decrease_values[1:].sum(), actor_parameters),
+        ))  # fmt: skip
+        return barrier_loss(classification_values, decrease_values, unsafe, **kwargs)
+
+    monkeypatch.setattr(agent_module, "barrier_loss", recording_barrier_loss)
+    model.train_step(model.replay_buffer.sample(model.batch_size))
+    ((start_to_barrier, imagined_to_barrier, imagined_to_actor),) = norms
+    # The start states' row reaches the barrier only without the option; the imagined rows always reach the
+    # barrier and, through the imagined dynamics, the actor.
+    assert (start_to_barrier == 0.0) == detach_start
+    assert imagined_to_barrier > 0.0
+    assert imagined_to_actor > 0.0
+
+
 def test_unsafe_step_cost_scales_the_bce_probability():
     model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), safety_mode="lagrangian", **TINY)
     assert model._unsafe_step_cost(th.tensor([[0.0, 2.0], [1.0, 0.0]])) == pytest.approx(1.5)
