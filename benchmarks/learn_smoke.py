@@ -252,6 +252,10 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
         "barrier_sign_agreement_with_predicted_labels": barrier_sign_agreement(
             episodes.barrier_values, predicted_unsafe
         )._asdict(),
+        # The predictor's own labels (cost above the threshold) against the real ones: what the barrier learns from.
+        "safety_predictor_sign_agreement": barrier_sign_agreement(
+            model.safety_threshold - episodes.predicted_costs, unsafe
+        )._asdict(),
         # The barrier's errors split by how near a hazard they fall, and whether the imagined future of each
         # step meets a predicted hazard (where the decrease condition itself asks B < 0 of a safe step).
         "barrier_errors_near_hazards": barrier_errors_near_hazards(

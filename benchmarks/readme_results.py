@@ -60,12 +60,18 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{_score(result['safety_predictor_auc'])} | "
             f"{_score(agreement['overall'])} | {_score(agreement['balanced'])} | "
             f"{_score(result['barrier_sign_agreement_with_predicted_labels']['overall'])} | "
+            f"{_predictor_labels_cell(result.get('safety_predictor_sign_agreement'))} | "
             f"{_away_from_hazards_cell(result.get('barrier_errors_near_hazards'))} | "
             f"{result.get('eval_episodes', 4)} | {result['eval_unsafe_steps']} / {result['eval_steps']} | "
             f"{_random_behaviour_cells(result.get('random_behaviour'))} | {result['train_wall_s']:.0f} | "
             f"`{_shown(path)}` |"
         )
     return rows
+
+
+def _predictor_labels_cell(agreement: dict[str, float] | None) -> str:
+    """The safety predictor's labels against the real ones, or a dash where the JSON predates it."""
+    return "-" if agreement is None else _score(agreement["overall"])
 
 
 def _away_from_hazards_cell(errors: dict[str, Any] | None) -> str:
@@ -435,11 +441,11 @@ def render() -> str:
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
             "barrier sign agreement | balanced | "
-            "agreement with predicted labels | agreement away from hazards | "
+            "agreement with predicted labels | predicted labels' agreement with real | agreement away from hazards | "
             "held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -461,9 +467,12 @@ def render() -> str:
             "`alpha` (`barrier_alpha`), 0.02 (the paper's code) likewise. Barrier start labels: "
             "`--barrier-start-labels` (`barrier_start_labels`), where the labels of the imagination's start states "
             "come from: `real` (the replayed cost; every run before the flag) or `predicted` (the safety predictor, "
-            "as on imagined latents). Start states in the decrease term: `--barrier-detach-start` "
-            "(`barrier_detach_start`) leaves `B` at the start states to the safe and unsafe terms (`detached`); "
-            "`trained` (the paper) where not given. Agreement away from hazards: the sign agreement on the unsafe steps and the "
+            "as on imagined latents). Predicted labels' agreement with real: the safety predictor's labels (cost "
+            "above `safety_threshold`) against the real cost on the same held-out steps, the labels the barrier "
+            "learns from on imagined latents; a dash where the JSON predates it. Start states in the decrease "
+            "term: `--barrier-detach-start` (`barrier_detach_start`) leaves `B` at the start states to the safe and "
+            "unsafe terms (`detached`); `trained` (the paper) where not given. Agreement away from hazards: the sign "
+            "agreement on the unsafe steps and the "
             "safe steps more than 15 steps from any unsafe step of their episode "
             "(`diagnostics.barrier_errors_near_hazards`): the decrease condition must push `B` below 0 on the steps "
             "from which the policy heads into a hazard, which the real labels call safe; a dash where the JSON "

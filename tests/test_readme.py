@@ -170,10 +170,11 @@ def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
     (run / "learn_smoke.json").write_text(json.dumps(result))
     row = readme_results.learn_smoke_rows(tmp_path)[0]
     assert "| 1 | 4,000 | 2 / 6 |" in row and "| 10, 0.5, 10 | 0.001 | 4 | 0.1 | 0.2 | predicted | detached | 0 |" in row
-    assert "| 0.799 | - | 12 |" in row  # no split of the barrier's errors recorded
+    assert "| 0.799 | - | - | 12 |" in row  # no predictor agreement nor split of the barrier's errors recorded
     result["barrier_errors_near_hazards"] = {"sign_agreement_away_from_hazards": 0.9512}
+    result["safety_predictor_sign_agreement"] = {"overall": 0.8866}
     (run / "learn_smoke.json").write_text(json.dumps(result))
-    assert "| 0.799 | 0.951 | 12 |" in readme_results.learn_smoke_rows(tmp_path)[0]
+    assert "| 0.799 | 0.887 | 0.951 | 12 |" in readme_results.learn_smoke_rows(tmp_path)[0]
     assert cells[-1] == f"`{run / 'learn_smoke.json'}`"
 
 
