@@ -46,6 +46,8 @@ from sb3_latent_barrier.diagnostics import (
 from sb3_latent_barrier.safety import CostMonitor
 
 ACTION_REPEAT = 2
+#: Thresholds at which the held-out scores also read the safety predictor's labels.
+PREDICTOR_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)
 
 
 def make_env(env_id: str, seed: int, monitor_path: str | None = None) -> DummyVecEnv:
@@ -114,6 +116,12 @@ def main() -> None:
         help="barrier steps per update: one with the actor (the paper), the rest refit the barrier alone",
     )
     parser.add_argument(
+        "--safety-threshold",
+        type=float,
+        default=0.5,
+        help="predicted cost above which an imagined latent is unsafe (the barrier's label)",
+    )
+    parser.add_argument(
         "--barrier-detach-start",
         action="store_true",
         help="the decrease term leaves the barrier at the start states (the replayed posteriors) to the labels",
@@ -149,6 +157,7 @@ def main() -> None:
         result.setdefault("barrier_alpha", model.barrier_alpha)
         result.setdefault("barrier_start_labels", model.barrier_start_labels)
         result.setdefault("barrier_detach_start", model.barrier_detach_start)
+        result.setdefault("safety_threshold", model.safety_threshold)
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -182,6 +191,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         barrier_learning_rate=args.barrier_learning_rate,
         barrier_gradient_steps=args.barrier_gradient_steps,
         barrier_detach_start=args.barrier_detach_start,
+        safety_threshold=args.safety_threshold,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
         policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
@@ -210,6 +220,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_alpha": model.barrier_alpha,
         "barrier_start_labels": model.barrier_start_labels,
         "barrier_detach_start": model.barrier_detach_start,
+        "safety_threshold": model.safety_threshold,
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,
@@ -256,6 +267,11 @@ def evaluate(model: LatentBarrierAgent, args: argparse.Namespace, out: Path) -> 
         "safety_predictor_sign_agreement": barrier_sign_agreement(
             model.safety_threshold - episodes.predicted_costs, unsafe
         )._asdict(),
+        # The same at other thresholds: where the predictor's labels would have agreed best with the real ones.
+        "safety_predictor_sign_agreement_by_threshold": {
+            f"{threshold:g}": barrier_sign_agreement(threshold - episodes.predicted_costs, unsafe)._asdict()
+            for threshold in PREDICTOR_THRESHOLDS
+        },
         # The barrier's errors split by how near a hazard they fall, and whether the imagined future of each
         # step meets a predicted hazard (where the decrease condition itself asks B < 0 of a safe step).
         "barrier_errors_near_hazards": barrier_errors_near_hazards(

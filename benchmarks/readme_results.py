@@ -53,6 +53,7 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{result.get('barrier_alpha', LEARN_SMOKE_BARRIER_ALPHA):g} | "
             f"{result.get('barrier_start_labels', 'real')} | "
             f"{'detached' if result.get('barrier_detach_start', False) else 'trained'} | "
+            f"{result.get('safety_threshold', 0.5):g} | "
             f"{result.get('unsafe_chunk_fraction', 0.0):g} | "
             f"{result.get('seed_action_hold', 1)} | {result.get('learning_starts', LEARN_SMOKE_LEARNING_STARTS):,} | "
             f"{costly} / {len(train_costs)} | "
@@ -436,7 +437,7 @@ def render() -> str:
             "scored on held-out episodes:",
             "",
             "| env steps | updates | seed | cost pos weight | barrier coefs | barrier learning rate | barrier steps | "
-            "barrier margin | barrier alpha | barrier start labels | start states in the decrease term | "
+            "barrier margin | barrier alpha | barrier start labels | start states in the decrease term | safety threshold | "
             "unsafe chunk fraction | seed action hold | "
             "random steps first | "
             "training episodes with cost | training cost, first half / all | safety-predictor ROC AUC | "
@@ -444,8 +445,8 @@ def render() -> str:
             "agreement with predicted labels | predicted labels' agreement with real | agreement away from hazards | "
             "held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | "
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -471,8 +472,10 @@ def render() -> str:
             "above `safety_threshold`) against the real cost on the same held-out steps, the labels the barrier "
             "learns from on imagined latents; a dash where the JSON predates it. Start states in the decrease "
             "term: `--barrier-detach-start` (`barrier_detach_start`) leaves `B` at the start states to the safe and "
-            "unsafe terms (`detached`); `trained` (the paper) where not given. Agreement away from hazards: the sign "
-            "agreement on the unsafe steps and the "
+            "unsafe terms (`detached`); `trained` (the paper) where not given. Safety threshold: "
+            "`--safety-threshold` (`safety_threshold`), the predicted cost above which an imagined latent is "
+            "labelled unsafe; 0.5 where the JSON predates it. Agreement away from hazards: the sign agreement on "
+            "the unsafe steps and the "
             "safe steps more than 15 steps from any unsafe step of their episode "
             "(`diagnostics.barrier_errors_near_hazards`): the decrease condition must push `B` below 0 on the steps "
             "from which the policy heads into a hazard, which the real labels call safe; a dash where the JSON "
