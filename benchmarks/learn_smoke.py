@@ -158,10 +158,12 @@ def main() -> None:
         result.setdefault("barrier_start_labels", model.barrier_start_labels)
         result.setdefault("barrier_detach_start", model.barrier_detach_start)
         result.setdefault("safety_threshold", model.safety_threshold)
+        if result.get("machine", {}).get("cpu") == machine()["cpu"]:  # trained on this CPU kind: the same choice
+            result.setdefault("precision", "bf16" if model.use_bf16 else "fp32")
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
-    result["machine"] = machine()
+    result.setdefault("machine", machine())  # the machine that trained the model; a rescore keeps it
     (out / "learn_smoke.json").write_text(json.dumps(result, indent=2))
     print(json.dumps({key: value for key, value in result.items() if not key.startswith("train_episode")}, indent=2))
 
@@ -221,6 +223,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_start_labels": model.barrier_start_labels,
         "barrier_detach_start": model.barrier_detach_start,
         "safety_threshold": model.safety_threshold,
+        "precision": "bf16" if model.use_bf16 else "fp32",
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,

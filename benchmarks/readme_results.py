@@ -64,10 +64,17 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"{_predictor_labels_cell(result.get('safety_predictor_sign_agreement'))} | "
             f"{_away_from_hazards_cell(result.get('barrier_errors_near_hazards'))} | "
             f"{result.get('eval_episodes', 4)} | {result['eval_unsafe_steps']} / {result['eval_steps']} | "
-            f"{_random_behaviour_cells(result.get('random_behaviour'))} | {result['train_wall_s']:.0f} | "
+            f"{_random_behaviour_cells(result.get('random_behaviour'))} | {_machine_cell(result)} | "
+            f"{result['train_wall_s']:.0f} | "
             f"`{_shown(path)}` |"
         )
     return rows
+
+
+def _machine_cell(result: dict[str, Any]) -> str:
+    """The training CPU, with the precision where the JSON records it."""
+    cpu = result.get("machine", {}).get("cpu", "-")
+    return f"{cpu}, {result['precision']}" if "precision" in result else cpu
 
 
 def _predictor_labels_cell(agreement: dict[str, float] | None) -> str:
@@ -444,9 +451,9 @@ def render() -> str:
             "barrier sign agreement | balanced | "
             "agreement with predicted labels | predicted labels' agreement with real | agreement away from hazards | "
             "held-out episodes | unsafe steps | random-action unsafe steps | "
-            "random-action ROC AUC | random-action sign agreement | train s | file |",
+            "random-action ROC AUC | random-action sign agreement | CPU, precision | train s | file |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
@@ -474,7 +481,9 @@ def render() -> str:
             "term: `--barrier-detach-start` (`barrier_detach_start`) leaves `B` at the start states to the safe and "
             "unsafe terms (`detached`); `trained` (the paper) where not given. Safety threshold: "
             "`--safety-threshold` (`safety_threshold`), the predicted cost above which an imagined latent is "
-            "labelled unsafe; 0.5 where the JSON predates it. Agreement away from hazards: the sign agreement on "
+            "labelled unsafe; 0.5 where the JSON predates it. CPU, precision: the CPU that trained the model and, "
+            "where recorded, the precision of its updates (`precision`: bf16 autocast where the CPU has AMX or "
+            "AVX-512 BF16, else fp32). Agreement away from hazards: the sign agreement on "
             "the unsafe steps and the "
             "safe steps more than 15 steps from any unsafe step of their episode "
             "(`diagnostics.barrier_errors_near_hazards`): the decrease condition must push `B` below 0 on the steps "

@@ -176,6 +176,13 @@ def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
     result["safety_predictor_sign_agreement"] = {"overall": 0.8866}
     (run / "learn_smoke.json").write_text(json.dumps(result))
     assert "| 0.799 | 0.887 | 0.951 | 12 |" in readme_results.learn_smoke_rows(tmp_path)[0]
+    assert "| - | 569 |" in readme_results.learn_smoke_rows(tmp_path)[0]  # no machine recorded
+    result.update(machine={"cpu": "AMD EPYC"})
+    (run / "learn_smoke.json").write_text(json.dumps(result))
+    assert "| AMD EPYC | 569 |" in readme_results.learn_smoke_rows(tmp_path)[0]
+    result.update(precision="fp32")
+    (run / "learn_smoke.json").write_text(json.dumps(result))
+    assert "| AMD EPYC, fp32 | 569 |" in readme_results.learn_smoke_rows(tmp_path)[0]
     assert cells[-1] == f"`{run / 'learn_smoke.json'}`"
 
 
