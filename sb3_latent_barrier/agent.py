@@ -160,7 +160,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         down by ``1 / (H N)`` per start state whenever it is active, while the safe term pushes it up by about
         ``1 / ((H + 1) N)`` and only below ``eta``: a safe posterior's ``B`` can be pulled below zero. In
         ``benchmarks/learn_smoke.py`` (margin 0.1, alpha 0.2, barrier learning rate 1e-3, fp32, side by side on one
-        machine) it did not help: held-out sign agreement 0.926 / 0.805 with ``False`` and 0.878 / 0.851 with
+        machine) it gave no consistent gain: held-out sign agreement 0.926 / 0.805 with ``False`` and 0.878 / 0.851 with
         ``True`` on seeds 3 / 4
     :param critic_learning_rate: critic learning rate (the paper's code: 8e-5)
     :param entropy_coef: actor entropy bonus (DreamerV2: 1e-4)
