@@ -18,7 +18,8 @@ deter 200, stoch 30, hidden 200, CNN depth 32, so embedding 1024; ``default``: t
   the process (``retain_cpu_memory=True``); ``--default-allocator`` builds it with ``retain_cpu_memory=False``
   to show what glibc's default costs.
 
-Once per run: ``peak_bf16_matmul_gflops`` / ``peak_fp32_matmul_gflops`` (2048^3 matmuls, median of a few), and
+Once per run: ``peak_bf16_matmul_gflops`` / ``peak_fp32_matmul_gflops`` (2048^3 matmuls, median of a few; the bf16
+one on 512^3 where the CPU lacks AMX / AVX-512 BF16, as ``peak_bf16_matmul_size`` records), and
 ``learn_env_steps_per_s``: the whole ``learn()`` loop on ``SafetyBullet/PointGoal1-v0`` (action repeat 2, package
 default sizes and precision). The replay buffer is first filled with ``learning_starts`` random steps (untimed),
 then ``--learn-steps`` agent steps are timed at the train ratio of ``--train-freq`` / ``--gradient-steps``
@@ -62,6 +63,7 @@ import envs_bullet  # noqa: F401  (registers the SafetyBullet tasks)
 from envs_bullet.wrappers import ActionRepeat
 from machine import cpu_model, load_average, report
 from sb3_latent_barrier import LatentBarrierAgent
+from sb3_latent_barrier.agent import bf16_supported
 from sb3_latent_barrier.buffers import SequenceSamples
 
 #: The reference implementation's update, measured on this machine kind (``../shared/DESIGN.md``).
@@ -97,6 +99,9 @@ LEARN_ENV_ID = "SafetyBullet/PointGoal1-v0"
 LEARN_ACTION_REPEAT = 2
 UNSAFE_FRACTION = 0.05
 PEAK_MATMUL_SIZE = 2048
+#: The bf16 peak's matmul size on a CPU without AMX / AVX-512 BF16, where one 2048^3 bf16 matmul takes minutes
+#: (128 s on a 2-core AVX2 EPYC): its rate is still measured, on a matmul of this size.
+SLOW_BF16_MATMUL_SIZE = 512
 
 
 class ImageEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -225,20 +230,26 @@ def time_policy_step(model: LatentBarrierAgent, calls: int) -> float:
     return statistics.median(times) * 1e3
 
 
-def peak_matmul_gflops(dtype: th.dtype, device: th.device, repeats: int) -> float:
-    """GFLOP/s of a ``2048 x 2048 @ 2048 x 2048`` matmul in ``dtype``: the median of ``repeats`` after one warm-up.
+def peak_matmul_gflops(dtype: th.dtype, device: th.device, repeats: int, size: int = PEAK_MATMUL_SIZE) -> float:
+    """GFLOP/s of a ``size x size @ size x size`` matmul in ``dtype``: the median of ``repeats`` after one warm-up.
 
     :param dtype: ``torch.bfloat16`` or ``torch.float32``
     :param device: where to multiply
     :param repeats: timed matmuls
+    :param size: the matrices' side (2048)
     :return: GFLOP/s
     """
     generator = th.Generator().manual_seed(2)
-    left = th.randn(PEAK_MATMUL_SIZE, PEAK_MATMUL_SIZE, generator=generator).to(device=device, dtype=dtype)
-    right = th.randn(PEAK_MATMUL_SIZE, PEAK_MATMUL_SIZE, generator=generator).to(device=device, dtype=dtype)
+    left = th.randn(size, size, generator=generator).to(device=device, dtype=dtype)
+    right = th.randn(size, size, generator=generator).to(device=device, dtype=dtype)
     th.matmul(left, right)
     times = [_timed(lambda: th.matmul(left, right), device) for _ in range(repeats)]
-    return 2.0 * PEAK_MATMUL_SIZE**3 / statistics.median(times) / 1e9
+    return 2.0 * size**3 / statistics.median(times) / 1e9
+
+
+def bf16_peak_matmul_size(device: th.device) -> int:
+    """The bf16 peak's matmul size: 2048 where the hardware runs bf16 fast, else :data:`SLOW_BF16_MATMUL_SIZE`."""
+    return PEAK_MATMUL_SIZE if bf16_supported(device) else SLOW_BF16_MATMUL_SIZE
 
 
 def write_profile(model: LatentBarrierAgent, samples: SequenceSamples, path: Path, rows: int = 40) -> None:
@@ -427,9 +438,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     sizes = TINY_SIZES if args.tiny else SIZES
     load_at_start = machine_info(False)["load_average_at_start"]
     peak_repeats = 3 if args.tiny else 5
+    bf16_size = bf16_peak_matmul_size(device)
     peaks = {
-        "peak_bf16_matmul_gflops": peak_matmul_gflops(th.bfloat16, device, peak_repeats),
+        "peak_bf16_matmul_gflops": peak_matmul_gflops(th.bfloat16, device, peak_repeats, size=bf16_size),
         "peak_fp32_matmul_gflops": peak_matmul_gflops(th.float32, device, peak_repeats),
+        "peak_bf16_matmul_size": bf16_size,
     }
     entries = {}
     for name in args.size_names:

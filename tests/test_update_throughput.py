@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from test_agent import TINY, DotEnv
 
 from sb3_latent_barrier import LatentBarrierAgent
+from sb3_latent_barrier.agent import bf16_supported
 from sb3_latent_barrier.world_model import ConvDecoder, ConvEncoder, normalize_image
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "update_throughput.py"
@@ -68,6 +69,8 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
         results["achieved_over_peak_bf16"], results["achieved_gflops"] / results["peak_bf16_matmul_gflops"], rel_tol=1e-9
     )
     assert results["tiny"] is True
+    # bf16 is timed on a smaller matmul where the CPU has no fast bf16 (one 2048^3 takes minutes there)
+    assert results["peak_bf16_matmul_size"] == (2048 if bf16_supported(th.device("cpu")) else 512)
     for key in ("minor_page_faults_per_update", "kernel_s_per_update"):
         assert math.isfinite(results[key]) and results[key] >= 0, (key, results[key])
     assert set(results["sizes"]) == {"reference", "default"}
