@@ -50,6 +50,11 @@ ACTION_REPEAT = 2
 PREDICTOR_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)
 
 
+def update_precision(model: LatentBarrierAgent) -> str:
+    """``"bf16"`` where the model's updates run under bf16 autocast, else ``"fp32"``."""
+    return "bf16" if model.use_bf16 else "fp32"
+
+
 def make_env(env_id: str, seed: int, monitor_path: str | None = None) -> DummyVecEnv:
     def build() -> gym.Env:
         env = CostMonitor(ActionRepeat(gym.make(env_id), ACTION_REPEAT), filename=monitor_path)
@@ -159,7 +164,7 @@ def main() -> None:
         result.setdefault("barrier_detach_start", model.barrier_detach_start)
         result.setdefault("safety_threshold", model.safety_threshold)
         if result.get("machine", {}).get("cpu") == machine()["cpu"]:  # trained on this CPU kind: the same choice
-            result.setdefault("precision", "bf16" if model.use_bf16 else "fp32")
+            result.setdefault("precision", update_precision(model))
     else:
         model, result = train(args, out)
     result.update(evaluate(model, args, out))
@@ -223,7 +228,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "barrier_start_labels": model.barrier_start_labels,
         "barrier_detach_start": model.barrier_detach_start,
         "safety_threshold": model.safety_threshold,
-        "precision": "bf16" if model.use_bf16 else "fp32",
+        "precision": update_precision(model),
         "unsafe_chunk_fraction": args.unsafe_chunk_fraction,
         "seed_action_hold": args.seed_action_hold,
         "learning_starts": args.learning_starts,

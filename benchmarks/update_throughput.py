@@ -99,8 +99,8 @@ LEARN_ENV_ID = "SafetyBullet/PointGoal1-v0"
 LEARN_ACTION_REPEAT = 2
 UNSAFE_FRACTION = 0.05
 PEAK_MATMUL_SIZE = 2048
-#: The bf16 peak's matmul size on a CPU without AMX / AVX-512 BF16, where one 2048^3 bf16 matmul takes minutes
-#: (128 s on a 2-core AVX2 EPYC): its rate is still measured, on a matmul of this size.
+#: The bf16 peak's matmul size on a CPU without AMX / AVX-512 BF16, where one 2048^3 bf16 matmul takes minutes:
+#: its rate is still measured, on a matmul of this size.
 SLOW_BF16_MATMUL_SIZE = 512
 
 
