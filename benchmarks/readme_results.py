@@ -71,6 +71,55 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
     return rows
 
 
+#: The held-out episodes ``benchmarks/learn_smoke.py`` scores by default: the runs the rank correlation compares.
+LEARN_SMOKE_EVAL_EPISODES = 12
+
+
+def learn_smoke_correlation_lines(results: Path = RESULTS) -> list[str]:
+    """How the held-out scores follow the policy's own unsafe steps: Spearman's rank correlation over the runs
+    scored on :data:`LEARN_SMOKE_EVAL_EPISODES` held-out episodes with both safe and unsafe steps."""
+    runs = [json.loads(path.read_text()) for path in sorted(results.glob("learn_smoke*/learn_smoke.json"))]
+    runs = [
+        run
+        for run in runs
+        if run.get("eval_episodes") == LEARN_SMOKE_EVAL_EPISODES and 0 < run["eval_unsafe_steps"] < run["eval_steps"]
+    ]
+    if len(runs) < 3:
+        return []
+    unsafe_share = [run["eval_unsafe_steps"] / run["eval_steps"] for run in runs]
+    agreement = spearman(unsafe_share, [run["barrier_sign_agreement"]["overall"] for run in runs])
+    auc = spearman(unsafe_share, [run["safety_predictor_auc"] for run in runs])
+    return [
+        f"Across the {len(runs)} runs above scored on {LEARN_SMOKE_EVAL_EPISODES} held-out episodes that hold both "
+        "safe and unsafe steps, Spearman's rank correlation with the share of held-out steps that are unsafe is "
+        f"{agreement:.2f} for the barrier sign agreement and {auc:.2f} for the safety-predictor ROC AUC: the sign "
+        f"agreement {'falls' if agreement < 0 else 'rises'} as the trained policy meets more hazards.",
+        "",
+    ]
+
+
+def spearman(x: list[float], y: list[float]) -> float:
+    """Spearman's rank correlation: Pearson's on the ranks, ties sharing their mean rank."""
+    if len(x) != len(y) or len(x) < 2:
+        raise ValueError(f"spearman needs two lists of one length >= 2, got {len(x)} and {len(y)} values.")
+    return statistics.correlation(_ranks(x), _ranks(y))
+
+
+def _ranks(values: list[float]) -> list[float]:
+    """1-based ranks, tied values sharing the mean of the ranks they span."""
+    order = sorted(range(len(values)), key=values.__getitem__)
+    ranks = [0.0] * len(values)
+    start = 0
+    while start < len(order):
+        end = start
+        while end + 1 < len(order) and values[order[end + 1]] == values[order[start]]:
+            end += 1
+        for index in order[start : end + 1]:
+            ranks[index] = (start + end) / 2 + 1
+        start = end + 1
+    return ranks
+
+
 def _machine_cell(result: dict[str, Any]) -> str:
     """The training CPU, with the precision where the JSON records it."""
     cpu = result.get("machine", {}).get("cpu", "-")
@@ -502,6 +551,7 @@ def render() -> str:
             "undefined because the episodes held no unsafe step.",
             "",
         ]
+        lines += learn_smoke_correlation_lines()
     lines += seed_exploration_lines()
     lines += hazard_visibility_lines()
     lines += imagined_label_lines()

@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
@@ -190,3 +192,32 @@ def test_learn_smoke_seed_cell_names_the_episode_seed_only_where_it_differs():
     assert readme_results._seed_cell({"seed": 2}) == "2"
     assert readme_results._seed_cell({"seed": 2, "env_seed": 2}) == "2"
     assert readme_results._seed_cell({"seed": 2, "env_seed": 0}) == "2 (episodes 0)"
+
+
+def test_spearman_ranks_ties_by_their_mean_rank():
+    assert readme_results._ranks([0.3, 0.1, 0.3, 0.2]) == [3.5, 1.0, 3.5, 2.0]
+    assert readme_results.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert readme_results.spearman([1, 2, 3, 4], [9, 7, 7, 1]) == pytest.approx(-0.9486832980505138)
+    with pytest.raises(ValueError, match="one length"):
+        readme_results.spearman([1, 2], [1])
+
+
+def test_learn_smoke_correlation_reads_the_runs_with_both_classes(tmp_path):
+    def write(name, unsafe_steps, agreement, auc, episodes=12):
+        run = tmp_path / f"learn_smoke_{name}"
+        run.mkdir()
+        result = {"eval_episodes": episodes, "eval_unsafe_steps": unsafe_steps, "eval_steps": 6000,
+                  "barrier_sign_agreement": {"overall": agreement}, "safety_predictor_auc": auc}
+        (run / "learn_smoke.json").write_text(json.dumps(result))
+
+    write("a", 100, 0.97, 0.90)
+    write("b", 400, 0.90, 0.99)
+    assert readme_results.learn_smoke_correlation_lines(tmp_path) == []  # under three runs
+    write("c", 900, 0.80, 0.95)
+    write("no_unsafe", 0, 1.0, float("nan"))  # AUC undefined: left out
+    write("rescored", 1500, 0.99, 0.50, episodes=36)  # another number of held-out episodes: left out
+    (line, blank) = readme_results.learn_smoke_correlation_lines(tmp_path)
+    assert blank == ""
+    assert line.startswith("Across the 3 runs above scored on 12 held-out episodes")
+    assert "is -1.00 for the barrier sign agreement and 0.50 for the safety-predictor ROC AUC" in line
+    assert "agreement falls as" in line
