@@ -174,11 +174,7 @@ def main(argv: list[str] | None = None) -> dict:
         results["update"] = time_update(args.repeats, args.seed)
         medians = {layout: statistics.median(values) for layout, values in results["update"].items()}
         results["update_speedup"] = medians["nchw"] / medians["channels_last"]
-    bf16_size = update_throughput.bf16_peak_matmul_size(th.device("cpu"))
-    results["peak_bf16_matmul_gflops"] = update_throughput.peak_matmul_gflops(
-        th.bfloat16, th.device("cpu"), args.repeats, size=bf16_size
-    )
-    results["peak_bf16_matmul_size"] = bf16_size
+    results.update(update_throughput.peak_bf16_entries(th.device("cpu"), args.repeats))
     results["machine"] = {"cpu_model": cpu_model(), "torch_threads": args.threads, "torch_version": th.__version__}
     results["settings"] = {"frames": args.frames, "repeats": args.repeats, "seed": args.seed}
     results["command"] = " ".join(["python", "benchmarks/conv_layout_speed.py", *(argv if argv is not None else sys.argv[1:])])

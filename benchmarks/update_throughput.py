@@ -252,6 +252,13 @@ def bf16_peak_matmul_size(device: th.device) -> int:
     return PEAK_MATMUL_SIZE if bf16_supported(device) else SLOW_BF16_MATMUL_SIZE
 
 
+def peak_bf16_entries(device: th.device, repeats: int) -> dict[str, float | int]:
+    """``peak_bf16_matmul_gflops`` timed at :func:`bf16_peak_matmul_size`, and that size as ``peak_bf16_matmul_size``."""
+    size = bf16_peak_matmul_size(device)
+    gflops = peak_matmul_gflops(th.bfloat16, device, repeats, size=size)
+    return {"peak_bf16_matmul_gflops": gflops, "peak_bf16_matmul_size": size}
+
+
 def write_profile(model: LatentBarrierAgent, samples: SequenceSamples, path: Path, rows: int = 40) -> None:
     """Profile one ``train_step`` (after the timed ones) and write torch.profiler's table, by self CPU time.
 
@@ -438,11 +445,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     sizes = TINY_SIZES if args.tiny else SIZES
     load_at_start = machine_info(False)["load_average_at_start"]
     peak_repeats = 3 if args.tiny else 5
-    bf16_size = bf16_peak_matmul_size(device)
     peaks = {
-        "peak_bf16_matmul_gflops": peak_matmul_gflops(th.bfloat16, device, peak_repeats, size=bf16_size),
+        **peak_bf16_entries(device, peak_repeats),
         "peak_fp32_matmul_gflops": peak_matmul_gflops(th.float32, device, peak_repeats),
-        "peak_bf16_matmul_size": bf16_size,
     }
     entries = {}
     for name in args.size_names:
