@@ -89,6 +89,13 @@ def main() -> None:
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
     parser.add_argument("--cost-pos-weight", type=float, default=50.0, help="BCE weight of unsafe steps")
+    parser.add_argument(
+        "--cost-scale",
+        type=float,
+        default=1.0,
+        help="weight of the safety predictor's loss in the world-model loss (the reconstruction term sums 12,288 "
+        "pixel entries; 1: every head weighted alike, as in the paper)",
+    )
     parser.add_argument("--barrier-decrease-coef", type=float, default=1.0, help="weight of the barrier's decrease term")
     parser.add_argument(
         "--barrier-classification-coef",
@@ -157,6 +164,7 @@ def main() -> None:
         result.pop("random_behaviour", None)  # rescored below, or dropped with --random-eval-hold 0
         result.setdefault("learning_starts", model.learning_starts)  # saved with the model; older JSONs lack it
         result.setdefault("barrier_learning_rate", model.barrier_learning_rate)
+        result.setdefault("cost_scale", model.cost_scale)
         result.setdefault("barrier_gradient_steps", model.barrier_gradient_steps)
         result.setdefault("barrier_margin", model.barrier_margin)
         result.setdefault("barrier_alpha", model.barrier_alpha)
@@ -191,6 +199,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         buffer_size=agent_steps + 1000,
         safety_mode=args.safety_mode,
         cost_pos_weight=args.cost_pos_weight,
+        cost_scale=args.cost_scale,
         barrier_coefs=(args.barrier_classification_coef, args.barrier_decrease_coef, args.barrier_classification_coef),
         barrier_margin=args.barrier_margin,
         barrier_alpha=args.barrier_alpha,
@@ -219,6 +228,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "action_repeat": ACTION_REPEAT,
         "safety_mode": args.safety_mode,
         "cost_pos_weight": args.cost_pos_weight,
+        "cost_scale": model.cost_scale,
         "barrier_decrease_coef": args.barrier_decrease_coef,
         "barrier_classification_coef": args.barrier_classification_coef,
         "barrier_learning_rate": model.barrier_learning_rate,
