@@ -174,6 +174,18 @@ def test_cost_loss_weighting():
         world_model_loss(world_model, *batch, cost_loss="hinge")
 
 
+def test_cost_scale_weighs_only_the_safety_predictor_term():
+    world_model = make_world_model()
+    batch = fake_batch()
+    th.manual_seed(3)
+    plain_loss, plain, _ = world_model_loss(world_model, *batch)
+    th.manual_seed(3)
+    scaled_loss, scaled, _ = world_model_loss(world_model, *batch, cost_scale=30.0)
+    assert scaled["cost_loss"].item() == pytest.approx(plain["cost_loss"].item(), rel=1e-6)
+    expected = plain_loss.item() + 29.0 * plain["cost_loss"].item()
+    assert scaled_loss.item() == pytest.approx(expected, rel=1e-5)
+
+
 def test_kl_balance_runs_and_matches_plain_value():
     world_model = make_world_model()
     batch = fake_batch()
