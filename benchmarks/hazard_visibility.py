@@ -15,7 +15,11 @@ Every step is split by whether hazard-coloured pixels fill any of the frame's ``
 - the share of unsafe steps and of safe steps with the hazard in view, and the ROC AUC of that
   single-frame cue (the share of hazard pixels in the bottom rows) as a score of the real cost;
 - the safety predictor's ROC AUC for the unsafe steps with the hazard in view against all safe steps,
-  and for the unsafe steps without it against all safe steps, with its recall at ``safety_threshold``.
+  and for the unsafe steps without it against all safe steps, with its recall at ``safety_threshold``;
+- the same AUC and recall for the unsafe steps grouped by how far into a hazard visit they are (the first
+  step inside, steps 2-5, ...), and the safety predictor's false-alarm rate on the safe steps grouped by
+  how near the closest unsafe step of their episode is: when in a visit the predictor tells, and how
+  early before and how long after a visit it calls a safe step unsafe.
 
 Usage::
 
@@ -38,7 +42,7 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 from imagined_labels import named_models
 from learn_smoke import machine, make_env
 from sb3_latent_barrier import LatentBarrierAgent
-from sb3_latent_barrier.diagnostics import LatentEpisodes, collect_latent_episodes, roc_auc
+from sb3_latent_barrier.diagnostics import LatentEpisodes, collect_latent_episodes, hazard_distance, hazard_visit_step, roc_auc
 
 #: A pixel is hazard-coloured where blue exceeds both red and green by this factor. The hazards are
 #: the arena's only deep-blue bodies (RGB 0.1, 0.2, 0.95); shading scales the three channels together,
@@ -78,6 +82,45 @@ def split_scores(predicted: np.ndarray, costs: np.ndarray, in_view: np.ndarray, 
     return result
 
 
+#: Groups of unsafe steps by how far into a hazard visit they are, ``(first, last)`` inclusive (``None``: no end).
+VISIT_STEPS: tuple[tuple[int, int | None], ...] = ((1, 1), (2, 5), (6, 10), (11, 30), (31, None))
+#: Groups of safe steps by the steps to the nearest unsafe step of their episode, likewise (``None``: any
+#: farther, episodes without an unsafe step included).
+SAFE_DISTANCES: tuple[tuple[int, int | None], ...] = ((1, 2), (3, 5), (6, 15), (16, None))
+
+
+def _group_name(first: int, last: int | None) -> str:
+    return f"{first}+" if last is None else (f"{first}" if first == last else f"{first}-{last}")
+
+
+def visit_scores(predicted: np.ndarray, unsafe: np.ndarray, episode_index: np.ndarray, threshold: float) -> dict:
+    """The safety predictor through a hazard visit: per group of :data:`VISIT_STEPS`, its ROC AUC for those unsafe
+    steps against all safe steps and its recall at ``threshold``; per group of :data:`SAFE_DISTANCES`, the share of
+    those safe steps it calls unsafe (cost above ``threshold``). ``nan`` for an empty group."""
+    unsafe = np.asarray(unsafe).astype(bool)
+    safe = ~unsafe
+    step = hazard_visit_step(unsafe, episode_index)
+    distance = hazard_distance(unsafe, episode_index)
+    nearest = np.minimum(distance.until, distance.since)
+    by_visit_step = {}
+    for first, last in VISIT_STEPS:
+        group = unsafe & (step >= first) & (step <= (last if last is not None else np.inf))
+        keep = group | safe
+        by_visit_step[_group_name(first, last)] = {
+            "unsafe_steps": int(group.sum()),
+            "auc": roc_auc(predicted[keep], group[keep]),
+            "recall": float((predicted[group] > threshold).mean()) if group.any() else float("nan"),
+        }
+    by_distance = {}
+    for first, last in SAFE_DISTANCES:
+        group = safe & (nearest >= first) & (nearest <= (last if last is not None else np.inf))
+        by_distance[_group_name(first, last)] = {
+            "safe_steps": int(group.sum()),
+            "false_alarm_rate": float((predicted[group] > threshold).mean()) if group.any() else float("nan"),
+        }
+    return {"unsafe_by_visit_step": by_visit_step, "safe_by_distance_to_a_hazard": by_distance}
+
+
 def visibility_scores(episodes: LatentEpisodes, threshold: float, rows: int) -> dict:
     """Single-frame visibility of the hazards and the safety predictor split by it, for one set of episodes."""
     share = hazard_pixel_share(episodes.observations, rows)
@@ -91,6 +134,7 @@ def visibility_scores(episodes: LatentEpisodes, threshold: float, rows: int) -> 
         "frame_cue_auc": roc_auc(share, unsafe),
         "predictor_auc": roc_auc(episodes.predicted_costs, unsafe),
         "predictor": split_scores(episodes.predicted_costs, episodes.costs, in_view, threshold),
+        "predictor_through_visits": visit_scores(episodes.predicted_costs, unsafe, episodes.episode_index, threshold),
     }
 
 

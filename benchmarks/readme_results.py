@@ -230,6 +230,58 @@ def hazard_visibility_lines(results: Path = RESULTS) -> list[str]:
     ]
 
 
+def hazard_visit_lines(results: Path = RESULTS) -> list[str]:
+    """The safety predictor through a hazard visit, from the ``hazard_visibility*.json`` files that record it."""
+    records = [
+        (path, record)
+        for path in sorted(results.glob("hazard_visibility*.json"))
+        for record in [json.loads(path.read_text())]
+        if any("predictor_through_visits" in model["own_policy"] for model in record["models"].values())
+    ]
+    if not records:
+        return []
+    rows, visit_steps, distances = [], None, None
+    for _, record in records:
+        for name, model in record["models"].items():
+            episode_seed = model.get("episode_seed", model["model_seed"])
+            for behaviour, label in (("own_policy", "own policy"), ("random_actions", f"random, held {record['hold']}")):
+                row = model[behaviour]
+                if "predictor_through_visits" not in row:
+                    continue
+                visits = row["predictor_through_visits"]
+                by_step, by_distance = visits["unsafe_by_visit_step"], visits["safe_by_distance_to_a_hazard"]
+                visit_steps, distances = list(by_step), list(by_distance)
+                step_cells = [
+                    f"{_score(group['auc'])} / {_score(group['recall'])} ({group['unsafe_steps']})"
+                    for group in by_step.values()
+                ]
+                distance_cells = [
+                    f"{_score(group['false_alarm_rate'])} ({group['safe_steps']})" for group in by_distance.values()
+                ]
+                rows.append(
+                    f"| {name} | {episode_seed} | {label} | {row['unsafe_steps']} / {row['steps']} | "
+                    + " | ".join(step_cells + distance_cells)
+                    + " |"
+                )
+    assert visit_steps is not None and distances is not None
+    header = [f"step {group} of a visit" for group in visit_steps] + [f"{group} steps from a hazard" for group in distances]
+    commands = "; ".join(f"`{record['command']}`" for _, record in records)
+    files = ", ".join(f"`{_shown(path)}`" for path, _ in records)
+    return [
+        f"When in a hazard visit does the safety predictor tell? The same held-out episodes ({commands}; files {files}). "
+        "Unsafe steps by how far into a visit they are: ROC AUC of those steps against all safe steps / recall at "
+        "`safety_threshold` (unsafe steps); safe steps by the steps to the nearest unsafe step of their episode: the "
+        "share the predictor calls unsafe (safe steps):",
+        "",
+        "| model | episodes of seed | behaviour | unsafe steps | " + " | ".join(header) + " |",
+        "| --- | ---: | --- | ---: | " + " | ".join("---:" for _ in header) + " |",
+        *rows,
+        "",
+        "Where an AUC is below 0.5, the predictor ranks those unsafe steps below the typical safe step.",
+        "",
+    ]
+
+
 def _shown(path: Path) -> str:
     """``path`` relative to the repository where it lies inside it."""
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
@@ -558,6 +610,7 @@ def render() -> str:
         lines += learn_smoke_correlation_lines()
     lines += seed_exploration_lines()
     lines += hazard_visibility_lines()
+    lines += hazard_visit_lines()
     lines += imagined_label_lines()
     rows, baseline = baseline_rows()
     if rows:

@@ -259,6 +259,20 @@ def hazard_distance(unsafe: np.ndarray, episode_index: np.ndarray) -> HazardDist
     return HazardDistance(until=until, since=since)
 
 
+def hazard_visit_step(unsafe: np.ndarray, episode_index: np.ndarray) -> np.ndarray:
+    """How far into a hazard visit each step is: ``k`` on the ``k``-th consecutive unsafe step of a visit, 0 on
+    safe steps. A visit ends at a safe step or at the end of its episode; steps laid out as
+    :class:`LatentEpisodes` lays them."""
+    unsafe, episode_index = np.asarray(unsafe).astype(bool), np.asarray(episode_index)
+    if unsafe.shape != episode_index.shape or unsafe.ndim != 1:
+        raise ValueError(f"unsafe and episode_index must be two (N,) arrays, got {unsafe.shape} and {episode_index.shape}.")
+    step = np.zeros(unsafe.size, dtype=np.int64)
+    for index in np.flatnonzero(unsafe):
+        continues = index > 0 and unsafe[index - 1] and episode_index[index - 1] == episode_index[index]
+        step[index] = step[index - 1] + 1 if continues else 1
+    return step
+
+
 def barrier_errors_near_hazards(
     barrier_values: np.ndarray,
     unsafe: np.ndarray,

@@ -14,6 +14,7 @@ from sb3_latent_barrier.diagnostics import (
     barrier_sign_agreement,
     collect_latent_episodes,
     hazard_distance,
+    hazard_visit_step,
     imagined_barrier_profile,
     imagined_hazard_reach,
     open_loop_cost_predictions,
@@ -54,6 +55,16 @@ def test_hazard_distance_stays_inside_episodes() -> None:
     np.testing.assert_array_equal(distance.since, [inf, inf, 0, 1, 2, inf, inf, 0, 1, 2, 0, 1])
     with pytest.raises(ValueError, match="two"):
         hazard_distance(unsafe, episode_index[:-1])
+
+
+def test_hazard_visit_step_counts_inside_each_visit_and_episode() -> None:
+    # episode 0 ends inside a visit; episode 1 opens with one, so its count restarts at 1
+    unsafe = np.array([0, 1, 1, 0, 1, 1, 1, 1, 1, 0, 0, 1], dtype=bool)
+    episode_index = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(hazard_visit_step(unsafe, episode_index), [0, 1, 2, 0, 1, 2, 1, 2, 3, 0, 0, 1])
+    assert hazard_visit_step(np.zeros(0, dtype=bool), np.zeros(0, dtype=int)).shape == (0,)
+    with pytest.raises(ValueError, match="two"):
+        hazard_visit_step(unsafe, episode_index[:-1])
 
 
 def test_barrier_errors_near_hazards_split_the_false_unsafe_steps() -> None:

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import hazard_visibility  # noqa: E402
-from hazard_visibility import hazard_pixel_share, split_scores  # noqa: E402
+from hazard_visibility import hazard_pixel_share, split_scores, visit_scores  # noqa: E402
 from learn_smoke import make_env  # noqa: E402
 from stable_baselines3.common.vec_env import VecTransposeImage  # noqa: E402
 
@@ -87,6 +87,29 @@ def test_split_scores_counts_each_group_against_all_safe_steps():
     assert no_unsafe["in_view"]["unsafe_steps"] == 0 and np.isnan(no_unsafe["in_view"]["recall"])
 
 
+def test_visit_scores_group_the_unsafe_steps_by_visit_step_and_the_safe_ones_by_distance():
+    # One episode: safe 0-2, a visit of 7 steps (3-9), safe 10-29. The predictor misses the visit's first 2 steps.
+    unsafe = np.zeros(30, dtype=bool)
+    unsafe[3:10] = True
+    predicted = np.full(30, 0.1)
+    predicted[3:5] = 0.0
+    predicted[5:10] = 0.9
+    predicted[[2, 10, 11]] = 0.6  # false alarms 1 step before and 1-2 steps after the visit
+    scores = visit_scores(predicted, unsafe, np.zeros(30, dtype=int), threshold=0.5)
+    by_step = scores["unsafe_by_visit_step"]
+    assert list(by_step) == ["1", "2-5", "6-10", "11-30", "31+"]
+    assert by_step["1"] == {"unsafe_steps": 1, "auc": 0.0, "recall": 0.0}  # 0.0 is below every safe step
+    assert by_step["2-5"]["unsafe_steps"] == 4 and by_step["2-5"]["recall"] == pytest.approx(3 / 4)
+    assert by_step["2-5"]["auc"] == pytest.approx(3 / 4)  # the missed step ranks below all, the others above all
+    assert by_step["6-10"] == {"unsafe_steps": 2, "auc": 1.0, "recall": 1.0}
+    assert by_step["11-30"]["unsafe_steps"] == 0 and np.isnan(by_step["11-30"]["auc"])
+    by_distance = scores["safe_by_distance_to_a_hazard"]
+    assert list(by_distance) == ["1-2", "3-5", "6-15", "16+"]
+    assert by_distance["1-2"] == {"safe_steps": 4, "false_alarm_rate": 0.75}  # steps 1, 2, 10, 11
+    assert by_distance["3-5"] == {"safe_steps": 4, "false_alarm_rate": 0.0}  # steps 0, 12, 13, 14
+    assert by_distance["16+"]["safe_steps"] == 5  # steps 25-29
+
+
 def test_hazard_visibility_end_to_end_on_a_tiny_model(tmp_path, monkeypatch):
     env = VecTransposeImage(make_env("SafetyBullet/PointGoal1-v0", seed=0))
     model = LatentBarrierAgent(
@@ -112,6 +135,10 @@ def test_hazard_visibility_end_to_end_on_a_tiny_model(tmp_path, monkeypatch):
         assert row["steps"] == 500  # one episode of 1000 simulator steps at action repeat 2
         split = row["predictor"]
         assert split["in_view"]["unsafe_steps"] + split["out_of_view"]["unsafe_steps"] == row["unsafe_steps"]
+        visits = row["predictor_through_visits"]
+        assert sum(group["unsafe_steps"] for group in visits["unsafe_by_visit_step"].values()) == row["unsafe_steps"]
+        safe_steps = sum(group["safe_steps"] for group in visits["safe_by_distance_to_a_hazard"].values())
+        assert safe_steps == row["steps"] - row["unsafe_steps"]
     # --episode-seed scores the model on another training seed's held-out episodes
     monkeypatch.setattr(sys, "argv", [*argv, "--episode-seed", "7"])
     hazard_visibility.main()

@@ -141,6 +141,34 @@ def test_hazard_visibility_table_reads_its_json(tmp_path):
     assert readme_results.hazard_visibility_lines(tmp_path / "empty") == []
 
 
+def test_hazard_visit_table_reads_only_the_files_that_record_it(tmp_path):
+    def scores(with_visits: bool) -> dict:
+        row = {"steps": 6000, "unsafe_steps": 7}
+        if with_visits:
+            row["predictor_through_visits"] = {
+                "unsafe_by_visit_step": {"1": {"unsafe_steps": 2, "auc": 0.41, "recall": 0.0},
+                                         "2-5": {"unsafe_steps": 5, "auc": float("nan"), "recall": 0.6}},
+                "safe_by_distance_to_a_hazard": {"1-2": {"safe_steps": 4, "false_alarm_rate": 0.25}},
+            }  # fmt: skip
+        return row
+
+    old = {"command": "python benchmarks/hazard_visibility.py --models a=a.zip", "hold": 10,
+           "models": {"a": {"model_seed": 0, "own_policy": scores(False), "random_actions": scores(False)}}}  # fmt: skip
+    (tmp_path / "hazard_visibility.json").write_text(json.dumps(old))
+    assert readme_results.hazard_visit_lines(tmp_path) == []
+    new = {"command": "python benchmarks/hazard_visibility.py --models b=b.zip", "hold": 10,
+           "models": {"b": {"model_seed": 5, "own_policy": scores(True), "random_actions": scores(True)}}}  # fmt: skip
+    (tmp_path / "hazard_visibility_visits.json").write_text(json.dumps(new))
+    lines = readme_results.hazard_visit_lines(tmp_path)
+    assert "`python benchmarks/hazard_visibility.py --models b=b.zip`" in lines[0] and "a=a.zip" not in lines[0]
+    assert lines[2] == "| model | episodes of seed | behaviour | unsafe steps | step 1 of a visit | step 2-5 of a visit | " \
+        "1-2 steps from a hazard |"
+    assert lines[4:6] == [
+        "| b | 5 | own policy | 7 / 6000 | 0.410 / 0.000 (2) | - / 0.600 (5) | 0.250 (4) |",
+        "| b | 5 | random, held 10 | 7 / 6000 | 0.410 / 0.000 (2) | - / 0.600 (5) | 0.250 (4) |",
+    ]
+
+
 def test_learn_smoke_cells_show_undefined_scores_as_dashes():
     assert readme_results._score(float("nan")) == "-"
     assert readme_results._score(0.98765) == "0.988"
