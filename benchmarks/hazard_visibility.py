@@ -18,8 +18,8 @@ Every step is split by whether hazard-coloured pixels fill any of the frame's ``
   and for the unsafe steps without it against all safe steps, with its recall at ``safety_threshold``;
 - the same AUC and recall for the unsafe steps grouped by how far into a hazard visit they are (the first
   step inside, steps 2-5, ...), and the safety predictor's false-alarm rate on the safe steps grouped by
-  how near the closest unsafe step of their episode is: when in a visit the predictor tells, and how
-  early before and how long after a visit it calls a safe step unsafe.
+  how near the closest unsafe step of their episode is (before or after it): when in a visit the
+  predictor tells, and how far from a visit it still calls a safe step unsafe.
 
 Usage::
 
