@@ -86,6 +86,8 @@ def main() -> None:
     )
     parser.add_argument("--learning-starts", type=int, default=2000, help="random agent steps first (4 seed episodes)")
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
+    parser.add_argument("--batch-size", type=int, default=16, help="sequences per world-model batch")
+    parser.add_argument("--sequence-length", type=int, default=32, help="steps per sequence of a batch")
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
     parser.add_argument("--cost-pos-weight", type=float, default=50.0, help="BCE weight of unsafe steps")
@@ -165,6 +167,8 @@ def main() -> None:
         result.setdefault("learning_starts", model.learning_starts)  # saved with the model; older JSONs lack it
         result.setdefault("barrier_learning_rate", model.barrier_learning_rate)
         result.setdefault("cost_scale", model.cost_scale)
+        result.setdefault("batch_size", model.batch_size)
+        result.setdefault("sequence_length", model.sequence_length)
         result.setdefault("barrier_gradient_steps", model.barrier_gradient_steps)
         result.setdefault("barrier_margin", model.barrier_margin)
         result.setdefault("barrier_alpha", model.barrier_alpha)
@@ -190,8 +194,8 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "CnnPolicy",
         env,
         learning_starts=args.learning_starts,
-        batch_size=16,
-        sequence_length=32,
+        batch_size=args.batch_size,
+        sequence_length=args.sequence_length,
         imagination_horizon=10,
         train_freq=100,
         gradient_steps=args.gradient_steps,
@@ -229,6 +233,8 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "safety_mode": args.safety_mode,
         "cost_pos_weight": args.cost_pos_weight,
         "cost_scale": model.cost_scale,
+        "batch_size": model.batch_size,
+        "sequence_length": model.sequence_length,
         "barrier_decrease_coef": args.barrier_decrease_coef,
         "barrier_classification_coef": args.barrier_classification_coef,
         "barrier_learning_rate": model.barrier_learning_rate,

@@ -46,6 +46,7 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
         rows.append(
             f"| {result['env_steps']:,} | {result['updates']} | {_seed_cell(result)} | "
             f"{result.get('cost_pos_weight', 10.0):g} | {result.get('cost_scale', 1.0):g} | "
+            f"{result.get('batch_size', 16)} x {result.get('sequence_length', 32)} | "
             f"{_barrier_coefs_cell(result)} | "
             f"{result.get('barrier_learning_rate') or LEARN_SMOKE_ACTOR_LEARNING_RATE:g} | "
             f"{result.get('barrier_gradient_steps', 1)} | "
@@ -544,7 +545,7 @@ def render() -> str:
             "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
             "scored on held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | cost scale | barrier coefs | barrier learning rate | "
+            "| env steps | updates | seed | cost pos weight | cost scale | batch | barrier coefs | barrier learning rate | "
             "barrier steps | "
             "barrier margin | barrier alpha | barrier start labels | start states in the decrease term | safety threshold | "
             "unsafe chunk fraction | seed action hold | "
@@ -554,14 +555,17 @@ def render() -> str:
             "agreement with predicted labels | predicted labels' agreement with real | agreement away from hazards | "
             "held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | CPU, precision | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | "
-            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | --- |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | "
+            "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+            "--- | ---: | --- |",
             *smoke,
             "",
             "Sign agreement: `B > 0` on safe steps and `B < 0` on unsafe ones against the real cost; "
             "balanced averages the two classes. Cost scale: `--cost-scale` (`LatentBarrierAgent(cost_scale=...)`), the "
             "safety predictor's weight in the world-model loss beside the reconstruction term's sum over 12,288 pixel "
-            "entries; 1 (every head alike, as in the paper) where the JSON predates recording it. "
+            "entries; 1 (every head alike, as in the paper) where the JSON predates recording it. Batch: "
+            "`--batch-size` x `--sequence-length`, the sequences of a world-model batch and their steps; 16 x 32 (the "
+            "script's defaults) where the JSON predates recording them. "
             "The barrier is trained on the safety predictor's labels: where it "
             "agrees with those far more than with the real ones, the predictor is the weak link, not the barrier. "
             "`learn_smoke`, `learn_smoke_20k` and `learn_smoke_pos50_uncalibrated` were run before the safety "
