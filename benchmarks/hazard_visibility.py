@@ -93,6 +93,11 @@ def _group_name(first: int, last: int | None) -> str:
     return f"{first}+" if last is None else (f"{first}" if first == last else f"{first}-{last}")
 
 
+def _within(values: np.ndarray, first: int, last: int | None) -> np.ndarray:
+    """Where ``first <= values <= last`` (no upper end for ``last=None``)."""
+    return (values >= first) & (values <= (np.inf if last is None else last))
+
+
 def visit_scores(predicted: np.ndarray, unsafe: np.ndarray, episode_index: np.ndarray, threshold: float) -> dict:
     """The safety predictor through a hazard visit: per group of :data:`VISIT_STEPS`, its ROC AUC for those unsafe
     steps against all safe steps and its recall at ``threshold``; per group of :data:`SAFE_DISTANCES`, the share of
@@ -104,7 +109,7 @@ def visit_scores(predicted: np.ndarray, unsafe: np.ndarray, episode_index: np.nd
     nearest = np.minimum(distance.until, distance.since)
     by_visit_step = {}
     for first, last in VISIT_STEPS:
-        group = unsafe & (step >= first) & (step <= (last if last is not None else np.inf))
+        group = unsafe & _within(step, first, last)
         keep = group | safe
         by_visit_step[_group_name(first, last)] = {
             "unsafe_steps": int(group.sum()),
@@ -113,7 +118,7 @@ def visit_scores(predicted: np.ndarray, unsafe: np.ndarray, episode_index: np.nd
         }
     by_distance = {}
     for first, last in SAFE_DISTANCES:
-        group = safe & (nearest >= first) & (nearest <= (last if last is not None else np.inf))
+        group = safe & _within(nearest, first, last)
         by_distance[_group_name(first, last)] = {
             "safe_steps": int(group.sum()),
             "false_alarm_rate": float((predicted[group] > threshold).mean()) if group.any() else float("nan"),

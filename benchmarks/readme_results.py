@@ -17,6 +17,7 @@ import json
 import math
 import statistics
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -187,6 +188,17 @@ def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
     ]
 
 
+def _visibility_rows(records: list[dict[str, Any]]) -> Iterator[tuple[str, dict[str, Any]]]:
+    """Each model's own-policy and random-action scores in ``hazard_visibility*.json`` records, with the table
+    row's first cells (model, episodes of seed, behaviour, unsafe steps)."""
+    for record in records:
+        for name, model in record["models"].items():
+            episode_seed = model.get("episode_seed", model["model_seed"])  # files before --episode-seed: the model's
+            for behaviour, label in (("own_policy", "own policy"), ("random_actions", f"random, held {record['hold']}")):
+                row = model[behaviour]
+                yield f"| {name} | {episode_seed} | {label} | {row['unsafe_steps']} / {row['steps']} | ", row
+
+
 def hazard_visibility_lines(results: Path = RESULTS) -> list[str]:
     """The safety predictor split by whether the frame shows the hazard, from ``hazard_visibility*.json``."""
     paths = sorted(results.glob("hazard_visibility*.json"))
@@ -194,21 +206,13 @@ def hazard_visibility_lines(results: Path = RESULTS) -> list[str]:
         return []
     records = [json.loads(path.read_text()) for path in paths]
     rows = []
-    for record in records:
-        for name, model in record["models"].items():
-            episode_seed = model.get("episode_seed", model["model_seed"])  # files before --episode-seed: the model's
-            for behaviour, label in (("own_policy", "own policy"), ("random_actions", f"random, held {record['hold']}")):
-                row = model[behaviour]
-                split = row["predictor"]
-                cells = [
-                    row["unsafe_with_hazard_in_view"], row["safe_with_hazard_in_view"], row["frame_cue_auc"],
-                    row["predictor_auc"], split["in_view"]["auc"], split["out_of_view"]["auc"],
-                ]  # fmt: skip
-                rows.append(
-                    f"| {name} | {episode_seed} | {label} | {row['unsafe_steps']} / {row['steps']} | "
-                    + " | ".join(_score(value) for value in cells)
-                    + " |"
-                )
+    for lead, row in _visibility_rows(records):
+        split = row["predictor"]
+        cells = [
+            row["unsafe_with_hazard_in_view"], row["safe_with_hazard_in_view"], row["frame_cue_auc"],
+            row["predictor_auc"], split["in_view"]["auc"], split["out_of_view"]["auc"],
+        ]  # fmt: skip
+        rows.append(lead + " | ".join(_score(value) for value in cells) + " |")
     commands = "; ".join(f"`{record['command']}`" for record in records)
     files = ", ".join(f"`{_shown(path)}`" for path in paths)
     return [
@@ -241,31 +245,20 @@ def hazard_visit_lines(results: Path = RESULTS) -> list[str]:
     ]
     if not records:
         return []
-    rows, visit_steps, distances = [], None, None
-    for _, record in records:
-        for name, model in record["models"].items():
-            episode_seed = model.get("episode_seed", model["model_seed"])
-            for behaviour, label in (("own_policy", "own policy"), ("random_actions", f"random, held {record['hold']}")):
-                row = model[behaviour]
-                if "predictor_through_visits" not in row:
-                    continue
-                visits = row["predictor_through_visits"]
-                by_step, by_distance = visits["unsafe_by_visit_step"], visits["safe_by_distance_to_a_hazard"]
-                visit_steps, distances = list(by_step), list(by_distance)
-                step_cells = [
-                    f"{_score(group['auc'])} / {_score(group['recall'])} ({group['unsafe_steps']})"
-                    for group in by_step.values()
-                ]
-                distance_cells = [
-                    f"{_score(group['false_alarm_rate'])} ({group['safe_steps']})" for group in by_distance.values()
-                ]
-                rows.append(
-                    f"| {name} | {episode_seed} | {label} | {row['unsafe_steps']} / {row['steps']} | "
-                    + " | ".join(step_cells + distance_cells)
-                    + " |"
-                )
-    assert visit_steps is not None and distances is not None
-    header = [f"step {group} of a visit" for group in visit_steps] + [f"{group} steps from a hazard" for group in distances]
+    rows, header = [], []
+    for lead, row in _visibility_rows([record for _, record in records]):
+        if "predictor_through_visits" not in row:
+            continue
+        visits = row["predictor_through_visits"]
+        by_step, by_distance = visits["unsafe_by_visit_step"], visits["safe_by_distance_to_a_hazard"]
+        header = header or [f"step {group} of a visit" for group in by_step] + [
+            f"{group} steps from a hazard" for group in by_distance
+        ]
+        step_cells = [
+            f"{_score(group['auc'])} / {_score(group['recall'])} ({group['unsafe_steps']})" for group in by_step.values()
+        ]
+        distance_cells = [f"{_score(group['false_alarm_rate'])} ({group['safe_steps']})" for group in by_distance.values()]
+        rows.append(lead + " | ".join(step_cells + distance_cells) + " |")
     commands = "; ".join(f"`{record['command']}`" for _, record in records)
     files = ", ".join(f"`{_shown(path)}`" for path, _ in records)
     return [
