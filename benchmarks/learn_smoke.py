@@ -46,6 +46,11 @@ from sb3_latent_barrier.diagnostics import (
 from sb3_latent_barrier.safety import CostMonitor
 
 ACTION_REPEAT = 2
+#: policy_kwargs of ``--model-size``; "paper" is LatentBarrierAgent's own default (the paper's code, Dreamer).
+MODEL_SIZES = {
+    "small": {"cnn_depth": 16, "deter_size": 100, "stoch_size": 20, "hidden_size": 100},
+    "paper": {"cnn_depth": 32, "deter_size": 200, "stoch_size": 30, "hidden_size": 200},
+}
 #: Thresholds at which the held-out scores also read the safety predictor's labels.
 PREDICTOR_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)
 
@@ -53,6 +58,11 @@ PREDICTOR_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)
 def update_precision(model: LatentBarrierAgent) -> str:
     """``"bf16"`` where the model's updates run under bf16 autocast, else ``"fp32"``."""
     return "bf16" if model.use_bf16 else "fp32"
+
+
+def model_sizes(model: LatentBarrierAgent) -> dict[str, int]:
+    """The network sizes of a built agent, keyed as ``MODEL_SIZES``."""
+    return {name: int(getattr(model.policy, name)) for name in MODEL_SIZES["small"]}
 
 
 def make_env(env_id: str, seed: int, monitor_path: str | None = None) -> DummyVecEnv:
@@ -88,6 +98,12 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
     parser.add_argument("--batch-size", type=int, default=16, help="sequences per world-model batch")
     parser.add_argument("--sequence-length", type=int, default=32, help="steps per sequence of a batch")
+    parser.add_argument(
+        "--model-size",
+        choices=sorted(MODEL_SIZES),
+        default="small",
+        help="world-model and MLP sizes: small (cnn depth 16, deter 100, stoch 20, hidden 100) or paper (32, 200, 30, 200)",
+    )
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
     parser.add_argument("--cost-pos-weight", type=float, default=50.0, help="BCE weight of unsafe steps")
@@ -169,6 +185,7 @@ def main() -> None:
         result.setdefault("cost_scale", model.cost_scale)
         result.setdefault("batch_size", model.batch_size)
         result.setdefault("sequence_length", model.sequence_length)
+        result.setdefault("model_sizes", model_sizes(model))
         result.setdefault("barrier_gradient_steps", model.barrier_gradient_steps)
         result.setdefault("barrier_margin", model.barrier_margin)
         result.setdefault("barrier_alpha", model.barrier_alpha)
@@ -214,7 +231,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         safety_threshold=args.safety_threshold,
         seed_action_hold=args.seed_action_hold,
         replay_buffer_kwargs=dict(unsafe_chunk_fraction=args.unsafe_chunk_fraction),
-        policy_kwargs=dict(cnn_depth=16, deter_size=100, stoch_size=20, hidden_size=100),
+        policy_kwargs=dict(MODEL_SIZES[args.model_size]),
         seed=args.seed,
         verbose=1,
     )
@@ -235,6 +252,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         "cost_scale": model.cost_scale,
         "batch_size": model.batch_size,
         "sequence_length": model.sequence_length,
+        "model_sizes": model_sizes(model),
         "barrier_decrease_coef": args.barrier_decrease_coef,
         "barrier_classification_coef": args.barrier_classification_coef,
         "barrier_learning_rate": model.barrier_learning_rate,
