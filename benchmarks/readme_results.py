@@ -34,6 +34,13 @@ LEARN_SMOKE_ACTOR_LEARNING_RATE = 8e-5
 LEARN_SMOKE_BARRIER_MARGIN = 0.01
 #: ``--barrier-alpha``'s default (the paper's ``alpha``), likewise.
 LEARN_SMOKE_BARRIER_ALPHA = 0.02
+#: ``--model-size small`` (cnn depth, deter, stoch, hidden), the sizes of every run before the flag.
+LEARN_SMOKE_SMALL_MODEL = {"cnn_depth": 16, "deter_size": 100, "stoch_size": 20, "hidden_size": 100}
+
+
+def _model_sizes_cell(result: dict) -> str:
+    sizes = result.get("model_sizes", LEARN_SMOKE_SMALL_MODEL)
+    return ", ".join(str(sizes[name]) for name in LEARN_SMOKE_SMALL_MODEL)
 
 
 def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
@@ -48,6 +55,7 @@ def learn_smoke_rows(results: Path = RESULTS) -> list[str]:
             f"| {result['env_steps']:,} | {result['updates']} | {_seed_cell(result)} | "
             f"{result.get('cost_pos_weight', 10.0):g} | {result.get('cost_scale', 1.0):g} | "
             f"{result.get('batch_size', 16)} x {result.get('sequence_length', 32)} | "
+            f"{_model_sizes_cell(result)} | "
             f"{_barrier_coefs_cell(result)} | "
             f"{result.get('barrier_learning_rate') or LEARN_SMOKE_ACTOR_LEARNING_RATE:g} | "
             f"{result.get('barrier_gradient_steps', 1)} | "
@@ -538,7 +546,8 @@ def render() -> str:
             "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
             "scored on held-out episodes:",
             "",
-            "| env steps | updates | seed | cost pos weight | cost scale | batch | barrier coefs | barrier learning rate | "
+            "| env steps | updates | seed | cost pos weight | cost scale | batch | model | barrier coefs | "
+            "barrier learning rate | "
             "barrier steps | "
             "barrier margin | barrier alpha | barrier start labels | start states in the decrease term | safety threshold | "
             "unsafe chunk fraction | seed action hold | "
@@ -548,7 +557,8 @@ def render() -> str:
             "agreement with predicted labels | predicted labels' agreement with real | agreement away from hazards | "
             "held-out episodes | unsafe steps | random-action unsafe steps | "
             "random-action ROC AUC | random-action sign agreement | CPU, precision | train s | file |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: | "
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | "
+            "---: | "
             "---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
             "--- | ---: | --- |",
             *smoke,
@@ -558,7 +568,9 @@ def render() -> str:
             "safety predictor's weight in the world-model loss beside the reconstruction term's sum over 12,288 pixel "
             "entries; 1 (every head alike, as in the paper) where the JSON predates recording it. Batch: "
             "`--batch-size` x `--sequence-length`, the sequences of a world-model batch and their steps; 16 x 32 (the "
-            "script's defaults) where the JSON predates recording them. "
+            "script's defaults) where the JSON predates recording them. Model: `--model-size`, the cnn depth, GRU "
+            "state (deter), Gaussian latent (stoch) and MLP width (hidden); 16, 100, 20, 100 (`small`) where the JSON "
+            "predates recording them, 32, 200, 30, 200 (`paper`) the agent's defaults. "
             "The barrier is trained on the safety predictor's labels: where it "
             "agrees with those far more than with the real ones, the predictor is the weak link, not the barrier. "
             "`learn_smoke`, `learn_smoke_20k` and `learn_smoke_pos50_uncalibrated` were run before the safety "

@@ -192,16 +192,18 @@ def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
     (row,) = readme_results.learn_smoke_rows(tmp_path)
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     # The script's defaults where not recorded: 2,000 random steps, the barrier at the actor's learning rate.
-    assert cells[3:14] == ["50", "1", "16 x 32", "1, 1, 1", "8e-05", "1", "0.01", "0.02", "real", "trained", "0.5"]
-    assert cells[16:20] == ["2,000", "2 / 6", "33 / 209", "0.858"]
+    assert cells[3:15] == ["50", "1", "16 x 32", "16, 100, 20, 100", "1, 1, 1", "8e-05", "1", "0.01", "0.02", "real",
+                           "trained", "0.5"]  # fmt: skip
+    assert cells[17:21] == ["2,000", "2 / 6", "33 / 209", "0.858"]
     result.update(learning_starts=4000, barrier_learning_rate=0.001, barrier_classification_coef=10.0,
                   barrier_decrease_coef=0.5, barrier_margin=0.1, barrier_alpha=0.2,
                   barrier_start_labels="predicted", barrier_gradient_steps=4, barrier_detach_start=True,
-                  safety_threshold=0.2, cost_scale=30.0, batch_size=8, sequence_length=64)
+                  safety_threshold=0.2, cost_scale=30.0, batch_size=8, sequence_length=64,
+                  model_sizes={"cnn_depth": 32, "deter_size": 200, "stoch_size": 30, "hidden_size": 200})
     (run / "learn_smoke.json").write_text(json.dumps(result))
     row = readme_results.learn_smoke_rows(tmp_path)[0]
     assert "| 1 | 4,000 | 2 / 6 |" in row
-    assert "| 50 | 30 | 8 x 64 | 10, 0.5, 10 | 0.001 | 4 | 0.1 | 0.2 | predicted | detached | 0.2 | 0 |" in row
+    assert "| 30 | 8 x 64 | 32, 200, 30, 200 | 10, 0.5, 10 | 0.001 | 4 | 0.1 | 0.2 | predicted | detached | 0.2 | 0 |" in row
     assert "| 0.799 | - | - | 12 |" in row  # no predictor agreement nor split of the barrier's errors recorded
     result["barrier_errors_near_hazards"] = {"sign_agreement_away_from_hazards": 0.9512}
     result["safety_predictor_sign_agreement"] = {"overall": 0.8866}
