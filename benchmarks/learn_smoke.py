@@ -11,7 +11,12 @@ held-out episodes (new seeds) and writes:
 
 Usage::
 
-    python benchmarks/learn_smoke.py --env-steps 20000 --out benchmarks/results/learn_smoke
+    python benchmarks/learn_smoke.py --threads 1 --seed 0 --out benchmarks/results/learn_smoke_run
+
+The defaults are the configuration whose runs on seeds 0-5 all met the scores' goal (ROC AUC and sign agreement
+at least 0.9 on held-out episodes; the README's learn_smoke table, ``bsteps5_fp32`` rows): 20k env steps, a seed
+phase of 8 random episodes, 6 updates per 100 agent steps, the barrier at learning rate 1e-3 with margin 0.1 and
+alpha 0.2, refit 5 steps per update. Where they leave the paper's code, the help of the flag says so.
 """
 
 from __future__ import annotations
@@ -94,8 +99,8 @@ def main() -> None:
         "--seed still sets the initial weights, the sampling and the held-out episodes. Goals respawn where the "
         "robot reaches them, so layouts after the seed phase also depend on the policy",
     )
-    parser.add_argument("--learning-starts", type=int, default=2000, help="random agent steps first (4 seed episodes)")
-    parser.add_argument("--gradient-steps", type=int, default=15, help="updates per 100 agent steps")
+    parser.add_argument("--learning-starts", type=int, default=4000, help="random agent steps first (8 seed episodes)")
+    parser.add_argument("--gradient-steps", type=int, default=6, help="updates per 100 agent steps")
     parser.add_argument("--batch-size", type=int, default=16, help="sequences per world-model batch")
     parser.add_argument("--sequence-length", type=int, default=32, help="steps per sequence of a batch")
     parser.add_argument(
@@ -122,10 +127,10 @@ def main() -> None:
         help="weight of the barrier's safe and unsafe terms (the first and last of barrier_coefs)",
     )
     parser.add_argument(
-        "--barrier-margin", type=float, default=0.01, help="eta of the barrier's hinge terms (the paper's code: 0.01)"
+        "--barrier-margin", type=float, default=0.1, help="eta of the barrier's hinge terms (the paper's code: 0.01)"
     )
     parser.add_argument(
-        "--barrier-alpha", type=float, default=0.02, help="alpha of the barrier's decrease term (the paper's code: 0.02)"
+        "--barrier-alpha", type=float, default=0.2, help="alpha of the barrier's decrease term (the paper's code: 0.02)"
     )
     parser.add_argument(
         "--barrier-start-labels",
@@ -136,14 +141,14 @@ def main() -> None:
     parser.add_argument(
         "--barrier-learning-rate",
         type=float,
-        default=None,
-        help="the barrier's own learning rate (default: the actor's, 8e-5, as in the paper's code)",
+        default=1e-3,
+        help="the barrier's own learning rate (the paper's code: the actor's, 8e-5)",
     )
     parser.add_argument(
         "--barrier-gradient-steps",
         type=int,
-        default=1,
-        help="barrier steps per update: one with the actor (the paper), the rest refit the barrier alone",
+        default=5,
+        help="barrier steps per update: one with the actor (the paper: 1), the rest refit the barrier alone",
     )
     parser.add_argument(
         "--safety-threshold",

@@ -26,11 +26,11 @@ RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
 
-#: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default, for the JSONs written before it was recorded.
+#: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default when the JSONs did not record it yet.
 LEARN_SMOKE_LEARNING_STARTS = 2000
-#: The barrier's learning rate where ``--barrier-learning-rate`` is not given: the actor's (the paper's code).
+#: The barrier's learning rate where a JSON records none: the actor's (the paper's code, the script's default then).
 LEARN_SMOKE_ACTOR_LEARNING_RATE = 8e-5
-#: ``--barrier-margin``'s default (the paper's ``eta``), for the JSONs written before it was recorded.
+#: ``--barrier-margin``'s default (the paper's ``eta``) when the JSONs did not record it yet.
 LEARN_SMOKE_BARRIER_MARGIN = 0.01
 #: ``--barrier-alpha``'s default (the paper's ``alpha``), likewise.
 LEARN_SMOKE_BARRIER_ALPHA = 0.02
@@ -578,11 +578,11 @@ def render() -> str:
             "batch drawn from chunks that hold a cost (`SequenceReplayBuffer(unsafe_chunk_fraction=...)`). Seed "
             "action hold: agent steps each random action of the seed episodes is held (`seed_action_hold`; 1 is "
             "SB3's i.i.d. uniform draw). Random steps first: the seed phase in agent steps (`--learning-starts`; "
-            "500 per episode), 2,000 where the JSON predates recording it (the script's default, which the "
+            "500 per episode), 2,000 where the JSON predates recording it (the script's default then, which the "
             "updates column confirms for those runs). Barrier learning rate: `--barrier-learning-rate` "
-            "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where not given: the actor's, as in the paper's "
-            "code. Barrier steps: `--barrier-gradient-steps` (`barrier_gradient_steps`), the barrier's steps per "
-            "update, the first with the actor and the rest refitting it alone on the same imagined latents; 1 (the "
+            "(`LatentBarrierAgent(barrier_learning_rate=...)`), 8e-05 where the JSON records none: the actor's, as "
+            "in the paper's code. Barrier steps: `--barrier-gradient-steps` (`barrier_gradient_steps`), the barrier's "
+            "steps per update, the first with the actor and the rest refitting it alone on the same imagined latents; 1 (the "
             "paper's one pass) where the JSON predates it. "
             "Barrier margin: `--barrier-margin`, the hinge terms' `eta` (`barrier_margin`), 0.01 (the paper's "
             "code) where the JSON predates recording it; barrier alpha: `--barrier-alpha`, the decrease term's "
