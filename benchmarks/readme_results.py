@@ -543,8 +543,8 @@ def render() -> str:
         lines += [
             "What the latent model and the barrier learn on PointGoal1 from pixels, small configuration, "
             "action repeat 2 (`python benchmarks/learn_smoke.py --threads 1 --env-steps N --gradient-steps G`, "
-            "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show); "
-            "scored on held-out episodes:",
+            "with `--seed`, `--env-seed`, `--learning-starts` and the other flags as the columns show; the script's "
+            "defaults are the config of the `bsteps5_fp32` rows); scored on held-out episodes:",
             "",
             "| env steps | updates | seed | cost pos weight | cost scale | batch | model | barrier coefs | "
             "barrier learning rate | "
