@@ -180,6 +180,11 @@ def main() -> None:
         th.set_num_threads(args.threads)
 
     out = Path(args.out)
+    if not args.evaluate_only and (out / "learn_smoke.json").exists():
+        parser.error(
+            f"{out} already holds a finished run (learn_smoke.json); training would overwrite it. Pass another --out, "
+            "or --evaluate-only to rescore that run."
+        )
     out.mkdir(parents=True, exist_ok=True)
     if args.evaluate_only:
         model = LatentBarrierAgent.load(out / "model.zip", device="cpu")

@@ -1,6 +1,7 @@
 """benchmarks/learn_smoke.py: the ``--model-size`` presets and how the JSON records the sizes of a built agent."""
 
 import inspect
+import json
 import sys
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from learn_smoke import MODEL_SIZES, make_env, model_sizes  # noqa: E402
+from learn_smoke import MODEL_SIZES, main, make_env, model_sizes  # noqa: E402
 from stable_baselines3.common.vec_env import VecTransposeImage  # noqa: E402
 
 from sb3_latent_barrier import LatentBarrierAgent  # noqa: E402
@@ -28,3 +29,13 @@ def test_model_sizes_reads_the_built_policy(size):
     model = LatentBarrierAgent("CnnPolicy", env, policy_kwargs=dict(MODEL_SIZES[size]), buffer_size=100, device="cpu")
     assert model_sizes(model) == MODEL_SIZES[size]
     env.close()
+
+
+def test_training_refuses_to_overwrite_a_finished_run(tmp_path, monkeypatch, capsys):
+    (tmp_path / "learn_smoke.json").write_text(json.dumps({"safety_predictor_auc": 0.95}))
+    monkeypatch.setattr(sys, "argv", ["learn_smoke.py", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        main()
+    error = capsys.readouterr().err
+    assert "already holds a finished run" in error and "--evaluate-only" in error
+    assert json.loads((tmp_path / "learn_smoke.json").read_text()) == {"safety_predictor_auc": 0.95}
