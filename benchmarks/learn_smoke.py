@@ -107,7 +107,8 @@ def main() -> None:
         "--model-size",
         choices=sorted(MODEL_SIZES),
         default="small",
-        help="world-model and MLP sizes: small (cnn depth 16, deter 100, stoch 20, hidden 100) or paper (32, 200, 30, 200)",
+        help="world-model and MLP sizes (cnn depth, deter, stoch, hidden): "
+        + " or ".join(f"{name} ({', '.join(map(str, sizes.values()))})" for name, sizes in MODEL_SIZES.items()),
     )
     parser.add_argument("--safety-mode", default="barrier")
     parser.add_argument("--out", default="benchmarks/results/learn_smoke")
