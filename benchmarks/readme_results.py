@@ -396,8 +396,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
             "",
         ]
         lines += claim_lines(result["runs"])
-        machines = sorted({_machine_name(run["machine"]) for run in result["runs"]})
-        lines += [f"Runs on: {'; '.join(machines)}.", ""]
+        lines += [runs_on_line(result["runs"]), ""]
         if result.get("unfinished"):
             count = len(result["unfinished"])
             verb = "run of this task is" if count == 1 else "runs of this task are"
@@ -512,8 +511,42 @@ def _steps_range(values: list[int]) -> str:
 
 
 def _machine_name(machine: dict[str, Any]) -> str:
-    name = f"{machine['cpu']} ({machine['cpu_count']} cores, {machine['torch_threads']} torch threads)"
+    """CPU, cores and torch threads, the precision where the run recorded it, and the GPU where one ran it."""
+    details = f"{machine['cpu_count']} cores, {machine['torch_threads']} torch threads"
+    if "precision" in machine:
+        details += f", {machine['precision']}"
+    name = f"{machine['cpu']} ({details})"
     return f"{name}, {machine['gpu']}" if machine.get("gpu") else name
+
+
+def _run_machines(run: dict[str, Any]) -> str:
+    """The machines of a run's attempts in the order they ran it (``A, then B`` for a run resumed elsewhere)."""
+    names = [_machine_name(attempt["machine"]) for attempt in run.get("attempts") or [{"machine": run["machine"]}]]
+    return ", then ".join(dict.fromkeys(names))
+
+
+def runs_on_line(runs: list[dict[str, Any]]) -> str:
+    """
+    Which machine ran which runs. One machine is named alone; with several, the machine of the most runs is named
+    for the rest, and each other one with its runs (label, budget and seeds).
+    """
+    by_machine: dict[str, list[dict[str, Any]]] = {}
+    for run in runs:
+        by_machine.setdefault(_run_machines(run), []).append(run)
+    ordered = sorted(by_machine.items(), key=lambda item: (-len(item[1]), item[0]))
+    if len(ordered) == 1:
+        return f"Runs on: {ordered[0][0]}."
+    parts = []
+    for name, members in ordered[1:]:
+        seeds: dict[tuple[int, str], list[int]] = {}
+        for run in sorted(members, key=lambda run: (run["budget"], run["label"], run["seed"])):
+            seeds.setdefault((run["budget"], run["label"]), []).append(run["seed"])
+        listed = "; ".join(
+            f"`{label}` at {budget:,} steps, {'seed' if len(group) == 1 else 'seeds'} {', '.join(map(str, group))}"
+            for (budget, label), group in seeds.items()
+        )
+        parts.append(f"{name}: {listed}")
+    return f"Runs on: {ordered[0][0]}, except these. " + ". ".join(parts) + "."
 
 
 def _safety_suite_rows(runs: list[dict[str, Any]]) -> list[str]:

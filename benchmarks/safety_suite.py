@@ -52,7 +52,8 @@ What is counted:
   seeded from the run's seed and the timestep, so runs of the same seed evaluated at the same step face the same
   layouts. Evaluations happen at step 0 and every ``--eval-freq`` steps (a tenth of the budget by default).
 - ``wall_s``: seconds of training and evaluation summed over the attempts, each up to the checkpoint the next one
-  resumed from; ``machine``: where the last attempt ran (``attempts`` lists every attempt's machine).
+  resumed from; ``machine``: where the last attempt ran, with the precision its updates ran in (``attempts`` lists
+  every attempt's machine).
 
 Files of a run (``<runs-dir>/<Task>/<label>/seed<seed>-<budget>steps/``): ``run.json`` (what the run is, with
 ``settings_hash``, a hash of the effective hyperparameters and env settings of its first attempt),
@@ -683,10 +684,20 @@ def derived_seed(seed: int, *keys: int) -> int:
     return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0])
 
 
-def machine_record(device: Any) -> dict[str, Any]:
+def model_precision(model: Any) -> str:
+    """
+    :param model: a built algorithm
+    :return: the precision its updates run in: ``"bf16"`` where the agent resolved ``precision`` to bf16 autocast
+        (``"auto"`` does so only on hardware with fast bf16), else ``"fp32"`` (the model-free baselines always)
+    """
+    return "bf16" if getattr(model, "use_bf16", False) else "fp32"
+
+
+def machine_record(device: Any, precision: str) -> dict[str, Any]:
     """
     :param device: the model's torch device
-    :return: what ran the run: CPU model, torch threads, GPU (when used), versions, load average
+    :param precision: the precision the model's updates run in (``model_precision``)
+    :return: what ran the run: CPU model, torch threads, GPU (when used), precision, versions, load average
     """
     import torch as th
 
@@ -695,6 +706,7 @@ def machine_record(device: Any) -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "torch_threads": th.get_num_threads(),
         "device": str(device),
+        "precision": precision,
         "torch": th.__version__,
         "python": platform.python_version(),
         "load_average": load_average(),
@@ -1235,7 +1247,7 @@ def _run_one_locked(spec: RunSpec, options: argparse.Namespace, run_dir: Path) -
             "settings_hash": recorded_hash,
         },
     )
-    machine = machine_record(model.device)
+    machine = machine_record(model.device, model_precision(model))
     with open(run_dir / "attempts.jsonl", "a") as file:
         started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         file.write(json.dumps({"started": started, "from_step": start_step, "machine": machine}) + "\n")

@@ -65,6 +65,22 @@ def test_tagged_barrier_runs_get_their_own_claim_sentence():
     assert "Cost Regret 0.0100 against 0.0600" in lines[1]
 
 
+def test_runs_on_line_says_which_machine_ran_which_runs():
+    xeon = {"cpu": "Xeon", "cpu_count": 2, "torch_threads": 1}
+    epyc = {"cpu": "EPYC", "cpu_count": 2, "torch_threads": 1, "precision": "fp32"}
+    runs = [{**_run("ppo", None, "state", 0.1, 1.0, 1.0, seed=seed), "machine": xeon} for seed in range(3)]
+    assert readme_results.runs_on_line(runs) == "Runs on: Xeon (2 cores, 1 torch threads)."
+    runs += [{**_run("latent_barrier", "barrier", "pixels", 0.1, 1.0, 1.0, seed=seed), "machine": epyc} for seed in (1, 0)]
+    resumed = {"machine": epyc, "attempts": [{"machine": xeon}, {"machine": epyc}, {"machine": epyc}]}
+    runs.append({**_run("latent_barrier", "none", "pixels", 0.1, 1.0, 1.0, seed=2), **resumed})
+    assert readme_results.runs_on_line(runs) == (
+        "Runs on: Xeon (2 cores, 1 torch threads), except these. "
+        "EPYC (2 cores, 1 torch threads, fp32): `latent_barrier-barrier@pixels` at 10,000 steps, seeds 0, 1. "
+        "Xeon (2 cores, 1 torch threads), then EPYC (2 cores, 1 torch threads, fp32): "
+        "`latent_barrier-none@pixels` at 10,000 steps, seed 2."
+    )
+
+
 def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
     def labels(rate, recall, precision):
         return [

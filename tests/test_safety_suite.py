@@ -14,6 +14,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch as th
@@ -120,6 +121,7 @@ def test_tiny_grid_writes_the_results_json(tiny_grid: tuple[Path, Path, subproce
         assert run["cost_regret"] == pytest.approx(run["total_training_cost"] / run["env_steps"])
         assert run["final_evaluation"]["episode_simulator_steps"] == [64, 64]
         assert run["machine"]["cpu"] and run["machine"]["torch_threads"] == 1
+        assert run["machine"]["precision"] == "fp32"  # the tiny preset's latent_barrier, and every baseline
         assert run["wall_s"] > 0
         # Finished runs give their checkpoints (replay buffers) back, and their lock file.
         assert not (ROOT / run["run_dir"] / "checkpoints").exists()
@@ -424,6 +426,14 @@ def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_and_tag(tm
     assert next(row for row in rows if row.startswith("| ppo_lagrangian | - | state | tiny |")).startswith(
         "| ppo_lagrangian | - | state | tiny | 1,000 | 1,000 | 1 | "
     )
+
+
+def test_the_machine_record_names_the_precision_the_updates_ran_in() -> None:
+    assert safety_suite.model_precision(SimpleNamespace(use_bf16=True)) == "bf16"
+    assert safety_suite.model_precision(SimpleNamespace(use_bf16=False)) == "fp32"
+    assert safety_suite.model_precision(SimpleNamespace()) == "fp32"  # the model-free baselines
+    record = safety_suite.machine_record(th.device("cpu"), "bf16")
+    assert record["precision"] == "bf16" and record["device"] == "cpu" and "gpu" not in record
 
 
 def test_a_locked_run_is_left_to_the_process_holding_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
