@@ -72,6 +72,12 @@ Resuming and concurrency:
   settings differ from the first attempt's (say, ``zoo_configs/<algo>.yml`` edited since) is refused, naming the
   keys: give the new configuration its own ``--tag`` (or ``--runs-dir``), or delete the run's folder to start it
   again.
+- A run's checkpoints stay on the machine that wrote them (git ignores them), while its logs may travel (a clone,
+  a copy of the results). A rerun of a run whose logs say it checkpointed (``checkpointed.json``, or the
+  checkpoint lines of its ``stdout.log``) but whose ``checkpoints/`` holds none is refused, before anything of
+  the run is touched, rather than started again over its logs; ``--list`` shows it as ``checkpoints missing``.
+  Restore its ``checkpoints/`` from the machine that ran it, or start it afresh under another ``--tag`` (or
+  ``--runs-dir``), or delete its folder to start it again.
 - The envs start new episodes when a run resumes: the episodes that were open at the checkpoint it resumes from
   are missing from ``training_episodes.csv`` (its rows stop at the checkpoint's step), while their cost up to that
   step still counts in ``total_cost`` and ``cost_regret``. So a resumed run's ``training_episodes.csv`` can sum to
@@ -97,9 +103,11 @@ import io
 import json
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -220,6 +228,12 @@ EXIT_AFTER_STEPS_STATUS = 137
 RUNNING_ELSEWHERE_STATUS = 75
 #: The run's lock file, and :func:`run_status` of a run whose lock is held.
 LOCK_NAME, RUNNING_ELSEWHERE = ".lock", "running elsewhere"
+#: Where a run's newest checkpoint step is recorded, beside its logs (its checkpoints stay out of git).
+CHECKPOINTED_NAME = "checkpointed.json"
+#: What a checkpoint prints to the run's ``stdout.log`` (:func:`checkpointed_step` reads it back for runs logged
+#: before ``checkpointed.json`` was written).
+CHECKPOINT_LINE = re.compile(r"^Checkpoint at (\d+) steps \(")
+CHECKPOINTS_MISSING = "checkpoints missing"
 #: Seeds rl_zoo3 and numpy accept.
 SEED_LIMIT = 2**32
 #: Streams of :func:`derived_seed`.
@@ -524,11 +538,50 @@ def run_status(run_dir: Path) -> str:
     if run_locked(run_dir):
         return RUNNING_ELSEWHERE
     checkpoint = latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX)
-    return f"resumable at {checkpoint.num_timesteps} steps" if checkpoint is not None else "new"
+    if checkpoint is not None:
+        return f"resumable at {checkpoint.num_timesteps} steps"
+    step = checkpointed_step(run_dir)
+    return f"{CHECKPOINTS_MISSING} (logged past its checkpoint at {step} steps)" if step is not None else "new"
+
+
+def checkpointed_step(run_dir: Path) -> int | None:
+    """
+    :param run_dir: a run's folder
+    :return: the step of the newest checkpoint the run's logs say it wrote (``checkpointed.json``, else the
+        checkpoint lines of ``stdout.log``), None when they say of none
+    """
+    marker = run_dir / CHECKPOINTED_NAME
+    if marker.exists():
+        return int(json.loads(marker.read_text())["num_timesteps"])
+    log = run_dir / "stdout.log"
+    if not log.exists():
+        return None
+    lines = log.read_text(errors="replace").splitlines()
+    steps = [int(match.group(1)) for line in lines if (match := CHECKPOINT_LINE.match(line))]
+    return max(steps) if steps else None
+
+
+def checkpoints_missing_message(run_dir: Path, step: int) -> str:
+    """
+    :param run_dir: a run's folder whose logs say it checkpointed, with no checkpoint in it
+    :param step: the newest checkpoint's step by its logs
+    :return: the problem and its fixes
+    """
+    return (
+        f"{run_dir} was logged past a checkpoint at {step} steps, but {run_dir / 'checkpoints'} holds no checkpoint "
+        "(checkpoints stay out of git, on the machine that wrote them), so the run cannot resume, and starting it "
+        "again would overwrite its logs. Restore its checkpoints/ folder from the machine that ran it; or start the "
+        f"run afresh under another --tag (or --runs-dir), which leaves these logs as they are; or delete {run_dir} "
+        "to start it again here."
+    )
 
 
 class RunLockedError(RuntimeError):
     """Another process holds the run's lock."""
+
+
+class CheckpointsMissingError(RuntimeError):
+    """The run's logs say it checkpointed, and its checkpoints are gone."""
 
 
 class RunMismatchError(ValueError):
@@ -622,6 +675,20 @@ def run_one_command(spec: RunSpec, options: argparse.Namespace) -> list[str]:
     return command
 
 
+_SAY_LOCK = threading.Lock()
+
+
+def say(line: str) -> None:
+    """
+    Print one line whole, flushed: the grid's worker threads print beside each other.
+
+    :param line: the line
+    """
+    with _SAY_LOCK:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
+
 def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunSpec]:
     """
     Run every unfinished run of the grid, each in its own process (``run-one``), ``options.jobs`` at a time;
@@ -644,19 +711,23 @@ def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunS
         name = f"[{spec.task} {spec.label} seed {spec.seed} {spec.budget} steps]"
         status = run_status(run_dir)
         if status == RUNNING_ELSEWHERE:
-            print(f"{name} {RUNNING_ELSEWHERE} (another process holds {run_dir / LOCK_NAME}): skipped", flush=True)
+            say(f"{name} {RUNNING_ELSEWHERE} (another process holds {run_dir / LOCK_NAME}): skipped")
             return RUNNING_ELSEWHERE
-        print(f"{name} {status}: starting", flush=True)
+        step = checkpointed_step(run_dir)
+        if status.startswith(CHECKPOINTS_MISSING) and step is not None:
+            say(f"{name} not started: {checkpoints_missing_message(run_dir, step)}")
+            return "failed"
+        say(f"{name} {status}: starting")
         start = time.time()
         with open(run_dir / "stdout.log", "a") as log:
             completed = subprocess.run(run_one_command(spec, options), stdout=log, stderr=subprocess.STDOUT, env=environment)
         if completed.returncode == RUNNING_ELSEWHERE_STATUS:
-            print(f"{name} {RUNNING_ELSEWHERE} (another process took {run_dir / LOCK_NAME} first): skipped", flush=True)
+            say(f"{name} {RUNNING_ELSEWHERE} (another process took {run_dir / LOCK_NAME} first): skipped")
             return RUNNING_ELSEWHERE
         outcome = (
             "finished" if completed.returncode == 0 else f"FAILED (exit {completed.returncode}, see {run_dir / 'stdout.log'})"
         )
-        print(f"{name} {outcome} in {time.time() - start:.0f} s", flush=True)
+        say(f"{name} {outcome} in {time.time() - start:.0f} s")
         return "finished" if completed.returncode == 0 else "failed"
 
     with ThreadPoolExecutor(max_workers=max(options.jobs, 1)) as pool:
@@ -998,6 +1069,7 @@ class ResumableCheckpoint(CheckpointCallback):
             self.model.save_replay_buffer(buffer_path.with_name(buffer_path.name + ".tmp"))  # type: ignore[attr-defined]
             os.replace(buffer_path.with_name(buffer_path.name + ".tmp"), buffer_path)
         self.last_saved = self.num_timesteps
+        write_json_atomically(Path(self.save_path).parent / CHECKPOINTED_NAME, state)
         prune_checkpoints(Path(self.save_path), self.keep)
         print(f"Checkpoint at {self.num_timesteps} steps ({self.clock():.0f} s)", flush=True)
 
@@ -1086,6 +1158,7 @@ def run_one(spec: RunSpec, options: argparse.Namespace) -> Path:
     :raises RunLockedError: when another process holds the run's lock
     :raises RunMismatchError: when the folder holds a different run, or one whose first attempt had other
         effective hyperparameters or env settings than this one would resume with
+    :raises CheckpointsMissingError: when the run's logs say it checkpointed and its checkpoints are gone
     """
     run_dir = spec.run_dir(options.runs_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -1174,6 +1247,9 @@ def _run_one_locked(spec: RunSpec, options: argparse.Namespace, run_dir: Path) -
     if (run_dir / "done.json").exists():
         print(f"{run_dir} is finished; nothing to do.")
         return run_dir
+    checkpointed = checkpointed_step(run_dir)
+    if checkpointed is not None and latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX) is None:
+        raise CheckpointsMissingError(checkpoints_missing_message(run_dir, checkpointed))
 
     # Checkpoints hold the replay buffer (a GB from pixels) and rl_zoo3's own files: keep them out of git.
     (run_dir / "checkpoints").mkdir(exist_ok=True)
@@ -1375,7 +1451,7 @@ def run_one_main(argv: Sequence[str]) -> None:
     except RunLockedError as error:
         print(f"{RUNNING_ELSEWHERE}: {error}", file=sys.stderr, flush=True)
         raise SystemExit(RUNNING_ELSEWHERE_STATUS) from None
-    except RunMismatchError as error:
+    except (RunMismatchError, CheckpointsMissingError) as error:
         raise SystemExit(f"error: {error}") from None
 
 

@@ -207,6 +207,24 @@ def test_a_killed_run_resumes_to_the_uninterrupted_run(
     assert [int(row["timestep"]) for row in read_rows(run_dir / "training_episodes.csv")][-1] == 160
     (run_dir / "run.json").write_text(json.dumps(described))
 
+    # Its logs without its checkpoints (as in a clone, where git has none): refused, nothing of the run touched.
+    assert json.loads((run_dir / safety_suite.CHECKPOINTED_NAME).read_text())["num_timesteps"] == 128
+    aside = tmp_path / "checkpoints_elsewhere"
+    (run_dir / "checkpoints").rename(aside)
+    assert safety_suite.run_status(run_dir) == "checkpoints missing (logged past its checkpoint at 128 steps)"
+    logged = {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()}
+    with pytest.raises(SystemExit) as refused:
+        safety_suite.main(
+            ["run-one", "--task", "PointGoal1", "--algorithm", "latent_barrier:barrier", "--seed", "0",
+             "--budget", str(BUDGET), "--runs-dir", str(tmp_path), *TINY]
+        )  # fmt: skip
+    message = str(refused.value.code)
+    assert f"{run_dir} was logged past a checkpoint at 128 steps, but {run_dir / 'checkpoints'} holds no" in message
+    assert "Restore its checkpoints/ folder" in message and "another --tag" in message and f"delete {run_dir}" in message
+    assert {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()} == logged
+    assert not (run_dir / "checkpoints").exists()
+    aside.rename(run_dir / "checkpoints")
+
     resumed = run_one(tmp_path, "latent_barrier:barrier")
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     attempts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines()]
@@ -465,6 +483,32 @@ def test_a_locked_run_is_left_to_the_process_holding_it(tmp_path: Path, capsys: 
         assert not (run_dir / "stdout.log").exists() and not (run_dir / "run.json").exists()
     finally:
         os.close(lock)
+    assert safety_suite.run_status(run_dir) == "new"
+
+
+def test_a_grid_leaves_a_run_whose_checkpoints_are_missing_as_it_is(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A run logged on another machine (its stdout.log says it checkpointed at 500 steps), without its checkpoints."""
+    run_dir = write_run(tmp_path, "ppo", 0, [(0, [0.0, 0.0], [0.0, 0.0])], 10.0, finished=False)
+    (run_dir / "stdout.log").write_text("Evaluation at 0 steps: reward 0.00, cost 0.00 (3 s)\nCheckpoint at 500 steps (9 s)\n")
+    logged = {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()}
+    assert safety_suite.checkpointed_step(run_dir) == 500
+    with pytest.raises(SystemExit, match="1 run\\(s\\) failed: PointGoal1 ppo@state seed 0"):
+        safety_suite.main(
+            ["--tasks", "PointGoal1", "--algorithms", "ppo", "--seeds", "0", "--budgets", "1000",
+             "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "results")]
+        )  # fmt: skip
+    output = capsys.readouterr().out
+    assert f"[PointGoal1 ppo@state seed 0 1000 steps] not started: {run_dir} was logged past a checkpoint at 500" in output
+    assert {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()} == logged
+    safety_suite.main(
+        ["--tasks", "PointGoal1", "--algorithms", "ppo", "--seeds", "0", "--budgets", "1000", "--runs-dir", str(tmp_path),
+         "--list"]
+    )  # fmt: skip
+    assert "checkpoints missing (logged past its checkpoint at 500 steps)" in capsys.readouterr().out
+    # Logs of a run stopped before its first checkpoint hold nothing to resume: it starts again.
+    (run_dir / "stdout.log").write_text("Evaluation at 0 steps: reward 0.00, cost 0.00 (3 s)\n")
     assert safety_suite.run_status(run_dir) == "new"
 
 
