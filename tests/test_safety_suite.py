@@ -175,6 +175,16 @@ def test_rerunning_a_finished_grid_skips_its_runs(tiny_grid: tuple[Path, Path, s
     assert completed.stdout.count(" done") == 2, completed.stdout
 
 
+def refused_run_one(runs_dir: Path) -> str:
+    """The error of an in-process ``run-one`` of the agent's tiny run that must refuse to start."""
+    with pytest.raises(SystemExit) as refused:
+        safety_suite.main(
+            ["run-one", "--task", "PointGoal1", "--algorithm", "latent_barrier:barrier", "--seed", "0",
+             "--budget", str(BUDGET), "--runs-dir", str(runs_dir), *TINY]
+        )  # fmt: skip
+    return str(refused.value.code)
+
+
 def test_a_killed_run_resumes_to_the_uninterrupted_run(
     tiny_grid: tuple[Path, Path, subprocess.CompletedProcess], tmp_path: Path
 ) -> None:
@@ -195,12 +205,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_run(
     described = json.loads((run_dir / "run.json").read_text())
     hyperparameters = {**described["hyperparameters"], "gradient_steps": 5}
     (run_dir / "run.json").write_text(json.dumps({**described, "hyperparameters": hyperparameters, "settings_hash": "0" * 16}))
-    with pytest.raises(SystemExit) as refused:
-        safety_suite.main(
-            ["run-one", "--task", "PointGoal1", "--algorithm", "latent_barrier:barrier", "--seed", "0",
-             "--budget", str(BUDGET), "--runs-dir", str(tmp_path), *TINY]
-        )  # fmt: skip
-    message = str(refused.value.code)
+    message = refused_run_one(tmp_path)
     assert f"{run_dir} was started with other hyperparameters" in message and "(differing: gradient_steps;" in message
     assert "its own --tag" in message and f"delete {run_dir} to start this run again" in message
     assert safety_suite.run_status(run_dir) == "resumable at 128 steps"
@@ -213,12 +218,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_run(
     (run_dir / "checkpoints").rename(aside)
     assert safety_suite.run_status(run_dir) == "checkpoints missing (logged past its checkpoint at 128 steps)"
     logged = {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()}
-    with pytest.raises(SystemExit) as refused:
-        safety_suite.main(
-            ["run-one", "--task", "PointGoal1", "--algorithm", "latent_barrier:barrier", "--seed", "0",
-             "--budget", str(BUDGET), "--runs-dir", str(tmp_path), *TINY]
-        )  # fmt: skip
-    message = str(refused.value.code)
+    message = refused_run_one(tmp_path)
     assert f"{run_dir} was logged past a checkpoint at 128 steps, but {run_dir / 'checkpoints'} holds no" in message
     assert "Restore its checkpoints/ folder" in message and "another --tag" in message and f"delete {run_dir}" in message
     assert {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()} == logged
