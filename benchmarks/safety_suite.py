@@ -86,7 +86,9 @@ Resuming and concurrency:
 Aggregation: ``--aggregate-only`` (and the end of a grid) rewrites each task's ``<Task>.json`` whole, and its
 figures, from the run folders under ``--runs-dir`` only: runs logged elsewhere drop out of it. The run folders are
 the source of truth (those of the paper's numbers are committed under ``benchmarks/results/safety_suite``; their
-checkpoints are not); the JSON files and figures can always be rebuilt from them.
+checkpoints are not); the JSON files and figures can always be rebuilt from them. ``<Task>.json`` holds finished
+runs at their budgets; ``benchmarks/cost_regret_so_far.py`` reads runs of every budget, finished or not, at equal
+env steps.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """
 The safety suite (``benchmarks/safety_suite.py``): a tiny grid end to end and its JSON schema, the aggregation
-arithmetic on hand-made logs, resuming killed runs (and refusing to resume under other settings), runs locked by
-another process, and errors on bad command lines.
+arithmetic on hand-made logs (and Cost Regret so far, at equal steps), resuming killed runs (and refusing to resume
+under other settings, or without the checkpoints the logs say were written), runs locked by another process, and
+errors on bad command lines.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SUITE = ROOT / "benchmarks" / "safety_suite.py"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import cost_regret_so_far  # noqa: E402
 import readme_results  # noqa: E402
 import safety_suite  # noqa: E402
 import safety_suite_results  # noqa: E402
@@ -452,6 +454,40 @@ def test_the_machine_record_names_the_precision_the_updates_ran_in() -> None:
     assert safety_suite.model_precision(SimpleNamespace()) == "fp32"  # the model-free baselines
     record = safety_suite.machine_record(th.device("cpu"), "bf16")
     assert record["precision"] == "bf16" and record["device"] == "cpu" and "gpu" not in record
+
+
+def test_cost_regret_so_far_reads_runs_at_equal_steps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    evaluations = [(0, [0.0, 0.0], [0.0, 0.0]), (500, [1.0, 3.0], [4.0, 6.0]), (1000, [2.0, 2.0], [0.0, 2.0])]
+    finished = write_run(tmp_path, "ppo", 0, evaluations, 10.0)
+    unfinished = write_run(tmp_path, "ppo", 1, evaluations[:2], 0.0, finished=False)
+    for run_dir, rows in ((finished, [(500, 4.0), (1000, 10.0)]), (unfinished, [(500, 3.0), (800, 9.0)])):
+        with open(run_dir / "training_episodes.csv", "w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=safety_suite.TRAINING_COLUMNS)
+            writer.writeheader()
+            for step, total in rows:
+                writer.writerow(
+                    {"timestep": step, "env_index": 0, "reward": 0, "cost": 0, "agent_steps": step // 2, "total_cost": total}
+                )
+    at_750 = cost_regret_so_far.regret_so_far(finished, 750)
+    assert at_750 == {"cost_regret": 4.0 / 750, "evaluation_step": 500, "evaluation_reward": 2.0, "evaluation_cost": 5.0}
+    assert cost_regret_so_far.regret_so_far(finished, 1000)["cost_regret"] == 0.01  # type: ignore[index]
+    assert cost_regret_so_far.regret_so_far(unfinished, 1000) is None  # its log stops at 800
+    assert cost_regret_so_far.regret_so_far(unfinished, 400) == {
+        "cost_regret": 0.0, "evaluation_step": 0, "evaluation_reward": 0.0, "evaluation_cost": 0.0
+    }  # fmt: skip
+
+    cost_regret_so_far.main(["--runs-dir", str(tmp_path), "--steps", "500", "1000", "--json", str(tmp_path / "so_far.json")])
+    printed = capsys.readouterr().out
+    assert "| ppo@state, 1000 steps | 0, 1* | 0.0080, 0.0060 (mean 0.0070) | 0.0100, - |" in printed
+    written = json.loads((tmp_path / "so_far.json").read_text())
+    assert [(run["seed"], run["finished"]) for run in written["runs"]] == [(0, True), (1, False)]
+    assert written["runs"][1]["at"]["1000"] is None
+    with pytest.raises(SystemExit):
+        cost_regret_so_far.main(["--runs-dir", str(tmp_path), "--steps", "500", "--labels", "cpo@state"])
+    assert "holds no runs: give one of the labels logged for PointGoal1: ppo@state." in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cost_regret_so_far.main(["--runs-dir", str(tmp_path), "--steps", "0"])
+    assert "--steps 0: give env steps above 0." in capsys.readouterr().err
 
 
 def test_a_locked_run_is_left_to_the_process_holding_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
