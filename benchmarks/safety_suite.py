@@ -715,8 +715,8 @@ def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunS
         if status == RUNNING_ELSEWHERE:
             say(f"{name} {RUNNING_ELSEWHERE} (another process holds {run_dir / LOCK_NAME}): skipped")
             return RUNNING_ELSEWHERE
-        step = checkpointed_step(run_dir)
-        if status.startswith(CHECKPOINTS_MISSING) and step is not None:
+        step = checkpointed_step(run_dir) if status.startswith(CHECKPOINTS_MISSING) else None
+        if step is not None:
             say(f"{name} not started: {checkpoints_missing_message(run_dir, step)}")
             return "failed"
         say(f"{name} {status}: starting")
