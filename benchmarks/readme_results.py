@@ -350,12 +350,16 @@ def _mean_std(values: list[float], digits: int) -> str:
 
 
 def safety_suite_files(results: Path = RESULTS) -> list[Path]:
-    """The ``<Task>.json`` files of the safety benchmark under ``results``, in the suite's task order."""
+    """
+    The ``<Task>.json`` files of the safety benchmark under ``results`` (named after their ``task``: other results
+    of a task, such as ``cost_regret_so_far_<Task>.json``, are not), in the suite's task order.
+    """
     order = ["PointGoal1", "PointGoal2", "PointButton1", "CarGoal1", "PointPush1", "DoggoGoal1"]
     files = []
     for path in results.glob("*.json"):
         result = json.loads(path.read_text())
-        if isinstance(result, dict) and "task" in result and isinstance(result.get("runs"), list) and result["runs"]:
+        suite_file = isinstance(result, dict) and result.get("task") == path.stem
+        if suite_file and isinstance(result.get("runs"), list) and result["runs"]:
             files.append(path)
     return sorted(files, key=lambda path: (order.index(path.stem) if path.stem in order else len(order), path.stem))
 

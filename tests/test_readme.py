@@ -81,6 +81,14 @@ def test_runs_on_line_says_which_machine_ran_which_runs():
     )
 
 
+def test_only_the_suites_task_files_make_the_safety_benchmark_section(tmp_path):
+    suite = {"task": "PointGoal1", "runs": [{"algorithm": "ppo"}]}
+    (tmp_path / "PointGoal1.json").write_text(json.dumps(suite))
+    (tmp_path / "cost_regret_so_far_PointGoal1.json").write_text(json.dumps({**suite, "steps": [1000]}))
+    (tmp_path / "PointGoal2.json").write_text(json.dumps({"task": "PointGoal2", "runs": []}))  # nothing finished yet
+    assert readme_results.safety_suite_files(tmp_path) == [tmp_path / "PointGoal1.json"]
+
+
 def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
     def labels(rate, recall, precision):
         return [
