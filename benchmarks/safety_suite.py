@@ -1249,8 +1249,9 @@ def _run_one_locked(spec: RunSpec, options: argparse.Namespace, run_dir: Path) -
     if (run_dir / "done.json").exists():
         print(f"{run_dir} is finished; nothing to do.")
         return run_dir
-    checkpointed = checkpointed_step(run_dir)
-    if checkpointed is not None and latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX) is None:
+    checkpoint = latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX)
+    checkpointed = checkpointed_step(run_dir) if checkpoint is None else None
+    if checkpointed is not None:
         raise CheckpointsMissingError(checkpoints_missing_message(run_dir, checkpointed))
 
     # Checkpoints hold the replay buffer (a GB from pixels) and rl_zoo3's own files: keep them out of git.
@@ -1280,7 +1281,6 @@ def _run_one_locked(spec: RunSpec, options: argparse.Namespace, run_dir: Path) -
     # The settings this attempt would train with (setup_experiment reads them again, and prints them).
     with contextlib.redirect_stdout(io.StringIO()):
         effective = dict(exp_manager.read_hyperparameters()[1])
-    checkpoint = latest_checkpoint(run_dir / "checkpoints", name_prefix=CHECKPOINT_PREFIX)
     current_hash = settings_hash(effective, env_kwargs, spec.env_id)
     recorded_hash = (
         check_resumed_settings(run_dir, previous, effective, env_kwargs, current_hash)
