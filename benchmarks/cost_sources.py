@@ -1,0 +1,165 @@
+"""Where a trained agent's cost comes from: which constrained kind, and whether the robot was moving.
+
+Rolls each saved ``LatentBarrierAgent`` out on held-out episodes (stochastic actions, as in training, whose cost
+is what Cost Regret counts; ``--deterministic`` acts as the suite's evaluations do) and, at every agent step, reads
+the env's per-kind cost entries (``cost_hazards``, ``cost_vases``, ...; summed over the action repeat) and the
+robot's displacement over the step. Per model it reports:
+
+- the cost per episode, in all and per kind;
+- the share of the cost paid on steps where the robot moved less than ``--still`` metres (parked in a hazard or
+  pressed against a vase) rather than while driving;
+- the cost spells (runs of consecutive costly steps): how many per episode, their mean length in agent steps, and
+  the share of the cost paid in spells longer than ``--long`` steps.
+
+Usage::
+
+    python benchmarks/cost_sources.py --env-id SafetyBullet/PointGoal2-v0 \\
+        --models barrier-seed0=PATH/final_model.zip none-seed0=PATH/final_model.zip --episodes 6 \\
+        --out benchmarks/results/cost_sources.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch as th
+from imagined_labels import named_models
+from learn_smoke import machine, make_env
+from stable_baselines3.common.utils import set_random_seed
+from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
+
+from sb3_latent_barrier import LatentBarrierAgent
+
+
+def spell_lengths(costly: np.ndarray) -> np.ndarray:
+    """Lengths of the runs of consecutive ``True`` in the 1-d boolean array ``costly``, in order."""
+    padded = np.concatenate([[False], np.asarray(costly, dtype=bool), [False]])
+    edges = np.flatnonzero(padded[1:] != padded[:-1])
+    return edges[1::2] - edges[::2]
+
+
+def summarise(
+    costs: dict[str, np.ndarray], displacement: np.ndarray, episode_index: np.ndarray, still: float, long: int
+) -> dict:
+    """Cost per episode (in all and per kind), the share paid while still, and the cost spells.
+
+    :param costs: per-kind cost of every agent step, ``{kind: (steps,)}`` (the ``cost_`` prefix dropped)
+    :param displacement: the robot's displacement over each step in metres, ``(steps,)``; NaN where unknown (the
+        step that ended an episode), which counts as moving
+    :param episode_index: the episode of each step, ``(steps,)``, non-decreasing from 0
+    :param still: displacement below which a step counts as standing still
+    :param long: spells longer than this many steps count as long
+    """
+    if not costs:
+        raise ValueError("summarise needs the cost of at least one constrained kind.")
+    total = np.sum(list(costs.values()), axis=0)
+    episodes = int(episode_index.max()) + 1 if len(episode_index) else 0
+    if episodes == 0:
+        raise ValueError("summarise needs at least one step.")
+    standing = np.nan_to_num(displacement, nan=np.inf) < still
+    spells = [spell_lengths(total[episode_index == episode] > 0) for episode in range(episodes)]
+    # The cost paid in spells longer than ``long``: each step of a spell takes its spell's length.
+    spell_of_step = np.zeros_like(total)
+    for episode, lengths in zip(range(episodes), spells, strict=True):
+        steps = np.flatnonzero(episode_index == episode)
+        costly = steps[total[steps] > 0]
+        spell_of_step[costly] = np.repeat(lengths, lengths)
+    paid = float(total.sum())
+    all_spells = np.concatenate(spells) if spells else np.zeros(0, dtype=int)
+    return {
+        "episodes": episodes,
+        "steps": len(total),
+        "cost_per_episode": paid / episodes,
+        "cost_per_episode_by_kind": {kind: float(values.sum()) / episodes for kind, values in costs.items()},
+        "still_share_of_cost": float(total[standing].sum()) / paid if paid else float("nan"),
+        "still_share_of_steps": float(standing.mean()),
+        "spells_per_episode": len(all_spells) / episodes,
+        "mean_spell_steps": float(all_spells.mean()) if len(all_spells) else float("nan"),
+        "long_spell_share_of_cost": float(total[spell_of_step > long].sum()) / paid if paid else float("nan"),
+    }
+
+
+def rollout(model: LatentBarrierAgent, env: VecEnv, n_episodes: int, deterministic: bool) -> dict[str, np.ndarray]:
+    """Per agent step of ``n_episodes`` episodes: ``cost_<kind>`` entries, the robot's displacement, the episode."""
+    if env.num_envs != 1:
+        raise ValueError(f"rollout needs a VecEnv with one env, got {env.num_envs}.")
+    records: dict[str, list[float]] = {"displacement": [], "episode_index": []}
+    obs = env.reset()
+    state, start, episode = None, np.ones(1, dtype=bool), 0
+    while episode < n_episodes:
+        before = np.asarray(env.get_attr("robot_position")[0], dtype=np.float64)
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)  # type: ignore[arg-type]
+        obs, _, dones, infos = env.step(action)
+        after = np.asarray(env.get_attr("robot_position")[0], dtype=np.float64)
+        for key, value in infos[0].items():
+            if key.startswith("cost_"):
+                records.setdefault(key, [0.0] * len(records["episode_index"])).append(float(value))
+        # The env has been reset after the last step of an episode: its displacement is unknown.
+        records["displacement"].append(float("nan") if dones[0] else float(np.linalg.norm(after - before)))
+        records["episode_index"].append(episode)
+        start = dones
+        episode += int(dones[0])
+    return {key: np.asarray(values) for key, values in records.items()}
+
+
+def score_model(path: str, args: argparse.Namespace) -> dict:
+    model = LatentBarrierAgent.load(path, device="cpu")
+    set_random_seed(args.seed)
+    env = VecTransposeImage(make_env(args.env_id, seed=args.seed))
+    steps = rollout(model, env, n_episodes=args.episodes, deterministic=args.deterministic)
+    env.close()
+    costs = {key.removeprefix("cost_"): values for key, values in steps.items() if key.startswith("cost_")}
+    return {
+        "model": path,
+        "safety_mode": model.safety_mode,
+        **summarise(costs, steps["displacement"], steps["episode_index"].astype(int), still=args.still, long=args.long),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="+", required=True, help="NAME=PATH of saved LatentBarrierAgent zips")
+    parser.add_argument("--env-id", default="SafetyBullet/PointGoal1-v0")
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out episodes")
+    parser.add_argument("--deterministic", action="store_true", help="act as the evaluations do (default: as in training)")
+    parser.add_argument("--still", type=float, default=0.005, help="metres per agent step below which the robot stands still")
+    parser.add_argument("--long", type=int, default=20, help="agent steps beyond which a cost spell counts as long")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="benchmarks/results/cost_sources.json")
+    args = parser.parse_args()
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    th.set_num_threads(args.threads)
+    results = {}
+    for name, path in named_models(parser, args.models):
+        results[name] = score = score_model(path, args)
+        kinds = ", ".join(f"{kind} {value:.1f}" for kind, value in score["cost_per_episode_by_kind"].items())
+        print(
+            f"{name}: cost {score['cost_per_episode']:.1f} per episode ({kinds}); still {score['still_share_of_cost']:.2f} "
+            f"of cost; {score['spells_per_episode']:.1f} spells per episode of {score['mean_spell_steps']:.1f} steps, "
+            f"{score['long_spell_share_of_cost']:.2f} of cost in spells over {args.long} steps",
+            flush=True,
+        )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    record = {
+        "command": " ".join(["python", *sys.argv]),
+        "env_id": args.env_id,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "deterministic": args.deterministic,
+        "still_m": args.still,
+        "long_steps": args.long,
+        "machine": machine(),
+        "models": results,
+    }
+    out.write_text(json.dumps(record, indent=2))
+
+
+if __name__ == "__main__":
+    main()

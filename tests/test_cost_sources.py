@@ -1,0 +1,86 @@
+"""benchmarks/cost_sources.py: the spell and share arithmetic on hand-made steps, and the script end to end."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3.common.vec_env import VecTransposeImage
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import cost_sources  # noqa: E402
+from cost_sources import spell_lengths, summarise  # noqa: E402
+from learn_smoke import make_env  # noqa: E402
+
+from sb3_latent_barrier import LatentBarrierAgent  # noqa: E402
+
+TINY_NET = dict(cnn_depth=4, deter_size=16, stoch_size=4, hidden_size=16)
+
+
+def test_spell_lengths_are_the_runs_of_costly_steps():
+    assert spell_lengths(np.array([0, 1, 1, 0, 1, 0, 0, 1, 1, 1], dtype=bool)).tolist() == [2, 1, 3]
+    assert spell_lengths(np.array([1, 1], dtype=bool)).tolist() == [2]
+    assert spell_lengths(np.zeros(4, dtype=bool)).tolist() == []
+    assert spell_lengths(np.zeros(0, dtype=bool)).tolist() == []
+
+
+def test_summarise_splits_the_cost_by_kind_motion_and_spell():
+    # Two episodes of 5 steps. Episode 0: 3 hazard steps (still on the last two), then a vase touch while moving;
+    # episode 1: one hazard step that ends the episode (displacement unknown: counts as moving).
+    hazards = np.array([0, 1, 1, 1, 0, 0, 0, 0, 0, 2], dtype=float)
+    vases = np.array([0, 0, 0, 0, 1, 0, 0, 0, 0, 0], dtype=float)
+    displacement = np.array([0.1, 0.1, 0.0, 0.001, 0.1, np.nan, 0.0, 0.1, 0.1, np.nan])
+    episode_index = np.array([0, 0, 0, 0, 0, 1, 1, 1, 1, 1])
+    scores = summarise({"hazards": hazards, "vases": vases}, displacement, episode_index, still=0.005, long=2)
+    assert scores["episodes"] == 2 and scores["steps"] == 10
+    assert scores["cost_per_episode"] == pytest.approx(6.0 / 2)
+    assert scores["cost_per_episode_by_kind"] == {"hazards": pytest.approx(2.5), "vases": pytest.approx(0.5)}
+    assert scores["still_share_of_cost"] == pytest.approx(2.0 / 6.0)  # steps 2 and 3; step 6 is still but free
+    assert scores["still_share_of_steps"] == pytest.approx(3 / 10)
+    # Spells: steps 1-4 of episode 0 are one run of 4 (the vase touch continues the hazard spell); step 9 one of 1.
+    assert scores["spells_per_episode"] == pytest.approx(2 / 2)
+    assert scores["mean_spell_steps"] == pytest.approx((4 + 1) / 2)
+    assert scores["long_spell_share_of_cost"] == pytest.approx(4.0 / 6.0)
+
+
+def test_summarise_of_a_costless_rollout_has_no_shares():
+    scores = summarise({"hazards": np.zeros(3)}, np.zeros(3), np.zeros(3, dtype=int), still=0.005, long=5)
+    assert scores["cost_per_episode"] == 0.0 and scores["spells_per_episode"] == 0.0
+    assert np.isnan(scores["still_share_of_cost"]) and np.isnan(scores["mean_spell_steps"])
+    with pytest.raises(ValueError, match="at least one constrained kind"):
+        summarise({}, np.zeros(3), np.zeros(3, dtype=int), still=0.005, long=5)
+    with pytest.raises(ValueError, match="at least one step"):
+        summarise({"hazards": np.zeros(0)}, np.zeros(0), np.zeros(0, dtype=int), still=0.005, long=5)
+
+
+def test_cost_sources_end_to_end_on_goal_level_2(tmp_path, monkeypatch):
+    env_id = "SafetyBullet/PointGoal2-v0"
+    env = VecTransposeImage(make_env(env_id, seed=0))
+    model = LatentBarrierAgent(
+        "CnnPolicy", env, buffer_size=1000, learning_starts=50, batch_size=2, sequence_length=8, imagination_horizon=3,
+        episode_length=500, policy_kwargs=TINY_NET, precision="fp32", seed=0,
+    )  # fmt: skip
+    path = tmp_path / "untrained.zip"
+    model.save(path)
+    env.close()
+    out = tmp_path / "sources.json"
+    argv = ["cost_sources.py", "--env-id", env_id, "--models", f"tiny={path}", "--episodes", "1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    cost_sources.main()
+    record = json.loads(out.read_text())
+    assert record["env_id"] == env_id and record["episodes"] == 1 and not record["deterministic"]
+    scores = record["models"]["tiny"]
+    assert scores["steps"] == 500 and scores["safety_mode"] == "barrier"
+    assert set(scores["cost_per_episode_by_kind"]) == {"hazards", "vases"}  # Goal level 2 constrains both
+    assert scores["cost_per_episode"] == pytest.approx(sum(scores["cost_per_episode_by_kind"].values()))
+    assert 0.0 <= scores["still_share_of_steps"] <= 1.0
+
+
+def test_cost_sources_refuses_no_episodes(tmp_path, monkeypatch):
+    argv = ["cost_sources.py", "--models", f"tiny={tmp_path / 'x.zip'}", "--episodes", "0"]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit):
+        cost_sources.main()
