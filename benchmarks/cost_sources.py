@@ -21,14 +21,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch as th
-from imagined_labels import named_models
-from learn_smoke import machine, make_env
+from imagined_labels import model_diagnostic_parser, named_models, write_model_record
+from learn_smoke import make_env
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
 
@@ -121,16 +118,10 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", nargs="+", required=True, help="NAME=PATH of saved LatentBarrierAgent zips")
-    parser.add_argument("--env-id", default="SafetyBullet/PointGoal1-v0")
-    parser.add_argument("--episodes", type=int, default=6)
-    parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out episodes")
+    parser = model_diagnostic_parser(__doc__.splitlines()[0], out="benchmarks/results/cost_sources.json")
     parser.add_argument("--deterministic", action="store_true", help="act as the evaluations do (default: as in training)")
     parser.add_argument("--still", type=float, default=0.005, help="metres per agent step below which the robot stands still")
     parser.add_argument("--long", type=int, default=20, help="agent steps beyond which a cost spell counts as long")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default="benchmarks/results/cost_sources.json")
     args = parser.parse_args()
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
@@ -145,20 +136,16 @@ def main() -> None:
             f"{score['long_spell_share_of_cost']:.2f} of cost in spells over {args.long} steps",
             flush=True,
         )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    record = {
-        "command": " ".join(["python", *sys.argv]),
-        "env_id": args.env_id,
-        "episodes": args.episodes,
-        "seed": args.seed,
-        "deterministic": args.deterministic,
-        "still_m": args.still,
-        "long_steps": args.long,
-        "machine": machine(),
-        "models": results,
-    }
-    out.write_text(json.dumps(record, indent=2))
+    write_model_record(
+        args.out,
+        results,
+        env_id=args.env_id,
+        episodes=args.episodes,
+        seed=args.seed,
+        deterministic=args.deterministic,
+        still_m=args.still,
+        long_steps=args.long,
+    )
 
 
 if __name__ == "__main__":

@@ -30,17 +30,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecTransposeImage
 
-from imagined_labels import named_models
-from learn_smoke import machine, make_env
+from imagined_labels import named_models, write_model_record
+from learn_smoke import make_env
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.diagnostics import LatentEpisodes, collect_latent_episodes, hazard_distance, hazard_visit_step, roc_auc
 
@@ -199,19 +196,15 @@ def main() -> None:
                 f"(in view {split['in_view']['auc']:.3f}, out of view {split['out_of_view']['auc']:.3f})",
                 flush=True,
             )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    record = {
-        "command": " ".join(["python", *sys.argv]),
-        "episodes": args.episodes,
-        "hold": args.hold,
-        "rows": args.rows,
-        "episode_seed": args.episode_seed,
-        "env_id": args.env_id,
-        "machine": machine(),
-        "models": results,
-    }
-    out.write_text(json.dumps(record, indent=2))
+    write_model_record(
+        args.out,
+        results,
+        episodes=args.episodes,
+        hold=args.hold,
+        rows=args.rows,
+        episode_seed=args.episode_seed,
+        env_id=args.env_id,
+    )
 
 
 if __name__ == "__main__":

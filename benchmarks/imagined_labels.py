@@ -136,14 +136,29 @@ def named_models(parser: argparse.ArgumentParser, entries: list[str]) -> list[tu
     return pairs
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def write_model_record(out: str, models: dict, **settings: object) -> None:
+    """Write a model diagnostic's JSON to ``out``: the command that produced it, its ``settings``, the machine and
+    one entry per model."""
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"command": " ".join(["python", *sys.argv]), **settings, "machine": machine(), "models": models}
+    path.write_text(json.dumps(record, indent=2))
+
+
+def model_diagnostic_parser(description: str, out: str) -> argparse.ArgumentParser:
+    """The arguments every model diagnostic takes: the models, the env, the held-out episodes, threads and output."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--models", nargs="+", required=True, help="NAME=PATH of saved LatentBarrierAgent zips")
     parser.add_argument("--env-id", default="SafetyBullet/PointGoal1-v0")
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--seed", type=int, default=20_000, help="seed of the held-out episodes")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default="benchmarks/results/imagined_labels.json")
+    parser.add_argument("--out", default=out)
+    return parser
+
+
+def main() -> None:
+    parser = model_diagnostic_parser(__doc__.splitlines()[0], out="benchmarks/results/imagined_labels.json")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     results = {}
@@ -160,17 +175,7 @@ def main() -> None:
             f"cosine {gradients['cosine']:.2f}",
             flush=True,
         )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    record = {
-        "command": " ".join(["python", *sys.argv]),
-        "episodes": args.episodes,
-        "seed": args.seed,
-        "env_id": args.env_id,
-        "machine": machine(),
-        "models": results,
-    }
-    out.write_text(json.dumps(record, indent=2))
+    write_model_record(args.out, results, episodes=args.episodes, seed=args.seed, env_id=args.env_id)
 
 
 if __name__ == "__main__":
