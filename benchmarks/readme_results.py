@@ -305,7 +305,8 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
         record = json.loads(path.read_text())
         lines += [
             f"The safety predictor where the barrier reads it, on latents imagined k steps ahead of a real posterior "
-            f"state along the real actions (`{record['command']}`; {record['episodes']} held-out episodes per model, "
+            f"state along the real actions, on {record.get('env_id', 'SafetyBullet/PointGoal1-v0')} "
+            f"(`{record['command']}`; {record['episodes']} held-out episodes per model, "
             f"stochastic actions); labels at each model's `safety_threshold`; the actor's gradient norms from the "
             f"return and from the barrier on one imagination from every posterior; file `{_shown(path)}`:",
             "",
@@ -322,6 +323,40 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
                 f"{ahead[0]['auc']:.3f} / {ahead[5]['auc']:.3f} / {ahead[15]['auc']:.3f} | {own['label_rate']:.3f} | "
                 f"{ahead[5]['real_unsafe_rate']:.3f} | {own['recall']:.2f} | {own['precision']:.2f} | "
                 f"{low['recall']:.2f} | {low['precision']:.2f} | {_gradient_cells(model.get('actor_gradients'))} |"
+            )
+        lines.append("")
+    return lines
+
+
+def _share(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.2f}"
+
+
+def cost_source_lines(results: Path = RESULTS) -> list[str]:
+    """Where trained agents' cost comes from, from ``benchmarks/cost_sources.py``'s JSON files."""
+    lines: list[str] = []
+    for path in sorted(results.glob("cost_sources*.json")):
+        record = json.loads(path.read_text())
+        acting = "stochastic actions, as in training"
+        if record["deterministic"]:
+            acting = "deterministic actions, as the evaluations"
+        lines += [
+            f"Where the cost comes from on {record['env_id']} (`{record['command']}`; {record['episodes']} held-out "
+            f"episodes per model, {acting}): cost per episode of 500 agent steps by constrained kind; the share paid "
+            f"while the robot moved less than {record['still_m']:g} m per step; cost spells (runs of consecutive costly "
+            f"steps); the share paid in spells over {record['long_steps']} steps; file `{_shown(path)}`:",
+            "",
+            "| model | cost per episode | by kind | paid standing still | spells per episode | mean spell steps | "
+            f"in spells over {record['long_steps']} steps |",
+            "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
+        ]
+        for name, model in record["models"].items():
+            kinds = ", ".join(f"{kind} {value:.1f}" for kind, value in model["cost_per_episode_by_kind"].items())
+            spell = model["mean_spell_steps"]
+            lines.append(
+                f"| {name} | {model['cost_per_episode']:.1f} | {kinds} | {_share(model['still_share_of_cost'])} | "
+                f"{model['spells_per_episode']:.1f} | {'-' if math.isnan(spell) else f'{spell:.1f}'} | "
+                f"{_share(model['long_spell_share_of_cost'])} |"
             )
         lines.append("")
     return lines
@@ -655,6 +690,7 @@ def render() -> str:
     lines += hazard_visibility_lines()
     lines += hazard_visit_lines()
     lines += imagined_label_lines()
+    lines += cost_source_lines()
     rows, baseline = baseline_rows()
     if rows:
         lines += [

@@ -119,6 +119,33 @@ def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
     assert readme_results.imagined_label_lines(tmp_path / "empty") == []
 
 
+def test_cost_source_table_reads_the_diagnostic_json(tmp_path):
+    scores = {
+        "cost_per_episode": 762.75,
+        "cost_per_episode_by_kind": {"hazards": 20.5, "vases": 742.25},
+        "still_share_of_cost": 0.004,
+        "spells_per_episode": 1.5,
+        "mean_spell_steps": 250.16,
+        "long_spell_share_of_cost": 0.999,
+    }
+    record = {
+        "command": "python benchmarks/cost_sources.py --models a=x.zip",
+        "env_id": "SafetyBullet/PointGoal2-v0",
+        "episodes": 4,
+        "deterministic": False,
+        "still_m": 0.005,
+        "long_steps": 20,
+        "models": {"a": scores, "b": {**scores, "still_share_of_cost": float("nan"), "mean_spell_steps": float("nan")}},
+    }
+    (tmp_path / "cost_sources_x.json").write_text(json.dumps(record))
+    lines = readme_results.cost_source_lines(tmp_path)
+    assert "SafetyBullet/PointGoal2-v0" in lines[0] and "stochastic actions, as in training" in lines[0]
+    assert "`python benchmarks/cost_sources.py --models a=x.zip`" in lines[0] and "over 20 steps" in lines[2]
+    assert "| a | 762.8 | hazards 20.5, vases 742.2 | 0.00 | 1.5 | 250.2 | 1.00 |" in lines
+    assert "| b | 762.8 | hazards 20.5, vases 742.2 | - | 1.5 | - | 1.00 |" in lines
+    assert readme_results.cost_source_lines(tmp_path / "empty") == []
+
+
 def test_seed_exploration_table_reads_its_json(tmp_path):
     rows = [
         {"seed_action_hold": 1, "episodes": 20, "episodes_with_cost": 2, "mean_episode_cost": 21.06,
