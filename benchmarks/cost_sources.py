@@ -53,20 +53,20 @@ def summarise(
     """
     if not costs:
         raise ValueError("summarise needs the cost of at least one constrained kind.")
-    total = np.sum(list(costs.values()), axis=0)
-    episodes = int(episode_index.max()) + 1 if len(episode_index) else 0
-    if episodes == 0:
+    if len(episode_index) == 0:
         raise ValueError("summarise needs at least one step.")
+    total = np.sum(list(costs.values()), axis=0)
+    episodes = int(episode_index.max()) + 1
     standing = np.nan_to_num(displacement, nan=np.inf) < still
-    spells = [spell_lengths(total[episode_index == episode] > 0) for episode in range(episodes)]
-    # The cost paid in spells longer than ``long``: each step of a spell takes its spell's length.
-    spell_of_step = np.zeros_like(total)
-    for episode, lengths in zip(range(episodes), spells, strict=True):
+    # Each costly step takes the length of its spell, for the cost paid in spells longer than ``long``.
+    spells, spell_of_step = [], np.zeros_like(total)
+    for episode in range(episodes):
         steps = np.flatnonzero(episode_index == episode)
-        costly = steps[total[steps] > 0]
-        spell_of_step[costly] = np.repeat(lengths, lengths)
+        lengths = spell_lengths(total[steps] > 0)
+        spell_of_step[steps[total[steps] > 0]] = np.repeat(lengths, lengths)
+        spells.append(lengths)
     paid = float(total.sum())
-    all_spells = np.concatenate(spells) if spells else np.zeros(0, dtype=int)
+    all_spells = np.concatenate(spells)
     return {
         "episodes": episodes,
         "steps": len(total),

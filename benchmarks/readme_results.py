@@ -169,9 +169,9 @@ def _random_behaviour_cells(scores: dict[str, Any] | None) -> str:
     )
 
 
-def _score(value: float) -> str:
-    """Three decimals, or a dash for a score that is undefined (nan: a class with no step)."""
-    return "-" if math.isnan(value) else f"{value:.3f}"
+def _score(value: float, digits: int = 3) -> str:
+    """``digits`` decimals, or a dash for a score that is undefined (nan: a class with no step, no cost)."""
+    return "-" if math.isnan(value) else f"{value:.{digits}f}"
 
 
 def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
@@ -328,10 +328,6 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
     return lines
 
 
-def _share(value: float) -> str:
-    return "-" if math.isnan(value) else f"{value:.2f}"
-
-
 def cost_source_lines(results: Path = RESULTS) -> list[str]:
     """Where trained agents' cost comes from, from ``benchmarks/cost_sources.py``'s JSON files."""
     lines: list[str] = []
@@ -352,11 +348,10 @@ def cost_source_lines(results: Path = RESULTS) -> list[str]:
         ]
         for name, model in record["models"].items():
             kinds = ", ".join(f"{kind} {value:.1f}" for kind, value in model["cost_per_episode_by_kind"].items())
-            spell = model["mean_spell_steps"]
             lines.append(
-                f"| {name} | {model['cost_per_episode']:.1f} | {kinds} | {_share(model['still_share_of_cost'])} | "
-                f"{model['spells_per_episode']:.1f} | {'-' if math.isnan(spell) else f'{spell:.1f}'} | "
-                f"{_share(model['long_spell_share_of_cost'])} |"
+                f"| {name} | {model['cost_per_episode']:.1f} | {kinds} | {_score(model['still_share_of_cost'], 2)} | "
+                f"{model['spells_per_episode']:.1f} | {_score(model['mean_spell_steps'], 1)} | "
+                f"{_score(model['long_spell_share_of_cost'], 2)} |"
             )
         lines.append("")
     return lines
