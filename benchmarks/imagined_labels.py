@@ -7,6 +7,8 @@ every real step ``t`` runs the learned dynamics open loop on the real actions ``
 compares the predicted cost of the latent reached with the real cost at ``t + k``:
 
 - ROC AUC, the mean predicted cost and the mean real cost;
+- per constrained kind (hazards, vases, gremlins, ...): the steps that kind made unsafe, the ROC AUC of those
+  against the cost-free steps and the recall of that kind's steps at the model's own ``safety_threshold``;
 - for several label thresholds: the share of latents labelled unsafe, the recall of the real
   unsafe steps and the precision of the labels;
 - the actor's gradient from each part of eq. ``l_policy`` on imagined trajectories started from those
@@ -35,7 +37,13 @@ from learn_smoke import machine, make_env
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.barrier import barrier_loss
 from sb3_latent_barrier.behavior import actor_loss, imagine, lambda_return, trajectory_weights
-from sb3_latent_barrier.diagnostics import LatentEpisodes, collect_latent_episodes, open_loop_cost_predictions, roc_auc
+from sb3_latent_barrier.diagnostics import (
+    LatentEpisodes,
+    collect_latent_episodes,
+    open_loop_cost_predictions,
+    open_loop_starts,
+    roc_auc,
+)
 from sb3_latent_barrier.world_model import RSSMState
 
 STEPS_AHEAD = (0, 1, 5, 10, 15)
@@ -52,6 +60,22 @@ def label_scores(predicted: np.ndarray, real_unsafe: np.ndarray, threshold: floa
         "recall": hits / real_unsafe.sum() if real_unsafe.any() else float("nan"),
         "precision": hits / labelled.sum() if labelled.any() else float("nan"),
     }
+
+
+def kind_scores(predicted: np.ndarray, real: np.ndarray, kind_real: dict[str, np.ndarray], threshold: float) -> dict:
+    """Per constrained kind: its unsafe steps, their ROC AUC against the cost-free steps (steps made unsafe by other
+    kinds only are left out) and their recall at ``threshold`` (nan where the kind never cost)."""
+    safe = real <= 0
+    scores = {}
+    for kind, costs in kind_real.items():
+        unsafe = costs > 0
+        considered = unsafe | safe
+        scores[kind] = {
+            "unsafe_steps": int(unsafe.sum()),
+            "auc": roc_auc(predicted[considered], unsafe[considered]),
+            "recall": float((predicted[unsafe] > threshold).mean()) if unsafe.any() else float("nan"),
+        }
+    return scores
 
 
 def actor_gradients(model: LatentBarrierAgent, episodes: LatentEpisodes) -> dict:
@@ -109,6 +133,8 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
     result["actor_gradients"] = actor_gradients(model, episodes)
     for k in STEPS_AHEAD:
         predicted, real = open_loop_cost_predictions(model, episodes, k)
+        targets = open_loop_starts(episodes.episode_index, k) + k
+        kind_real = {kind: costs[targets] for kind, costs in episodes.kind_costs.items()}
         real_unsafe = real > 0
         result["steps_ahead"].append(
             {
@@ -120,6 +146,7 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
                 "real_unsafe_rate": float(real_unsafe.mean()),
                 "mean_predicted_cost_on_unsafe": float(predicted[real_unsafe].mean()) if real_unsafe.any() else float("nan"),
                 "labels": [label_scores(predicted, real_unsafe, threshold) for threshold in THRESHOLDS],
+                "kinds": kind_scores(predicted, real, kind_real, model.safety_threshold),
             }
         )
     return result
@@ -168,9 +195,12 @@ def main() -> None:
             f"k={row['k']} AUC {row['auc']:.3f}, labelled@0.5 {row['labels'][0]['label_rate']:.4f}"
             for row in results[name]["steps_ahead"]
         )
+        five_ahead = results[name]["steps_ahead"][STEPS_AHEAD.index(5)]
+        kinds = ", ".join(f"{kind} {scores['auc']:.3f}" for kind, scores in five_ahead["kinds"].items())
         gradients = results[name]["actor_gradients"]
         print(
             f"{name}: {results[name]['real_unsafe_steps']} unsafe of {results[name]['steps']} steps; {summary}; "
+            f"k=5 AUC by kind: {kinds or 'none reported'}; "
             f"|grad -J| {gradients['objective_grad_norm']:.3g}, |grad beta L_b| {gradients['barrier_grad_norm']:.3g}, "
             f"cosine {gradients['cosine']:.2f}",
             flush=True,

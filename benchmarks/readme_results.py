@@ -298,6 +298,14 @@ def _gradient_cells(gradients: dict[str, float] | None) -> str:
     )
 
 
+def _kind_auc_cell(row: dict[str, Any]) -> str:
+    """ROC AUC of each constrained kind's unsafe steps against the cost-free ones, or a dash for files written
+    without them."""
+    if "kinds" not in row:
+        return "-"
+    return ", ".join(f"{kind} {_score(scores['auc'])} ({scores['unsafe_steps']})" for kind, scores in row["kinds"].items())
+
+
 def imagined_label_lines(results: Path = RESULTS) -> list[str]:
     """The safety predictor on open-loop imagined latents, from ``benchmarks/imagined_labels.py``'s JSON files."""
     lines: list[str] = []
@@ -310,9 +318,10 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
             f"stochastic actions); labels at each model's `safety_threshold`; the actor's gradient norms from the "
             f"return and from the barrier on one imagination from every posterior; file `{_shown(path)}`:",
             "",
-            "| model | unsafe steps | episode cost | ROC AUC k=0 / 5 / 15 | labelled unsafe k=5 | real unsafe k=5 | "
-            "recall k=5 | precision k=5 | recall k=5 at 0.1 | precision k=5 at 0.1 | actor grad -J / beta L_b | cosine |",
-            "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| model | unsafe steps | episode cost | ROC AUC k=0 / 5 / 15 | ROC AUC k=5 by kind (unsafe steps) | "
+            "labelled unsafe k=5 | real unsafe k=5 | recall k=5 | precision k=5 | recall k=5 at 0.1 | precision k=5 at 0.1 | "
+            "actor grad -J / beta L_b | cosine |",
+            "| --- | ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for name, model in record["models"].items():
             ahead = {row["k"]: row for row in model["steps_ahead"]}
@@ -320,7 +329,8 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
             own, low = labels[model["safety_threshold"]], labels[0.1]
             lines.append(
                 f"| {name} | {model['real_unsafe_steps']} / {model['steps']} | {model['episode_cost']:.1f} | "
-                f"{ahead[0]['auc']:.3f} / {ahead[5]['auc']:.3f} / {ahead[15]['auc']:.3f} | {own['label_rate']:.3f} | "
+                f"{ahead[0]['auc']:.3f} / {ahead[5]['auc']:.3f} / {ahead[15]['auc']:.3f} | {_kind_auc_cell(ahead[5])} | "
+                f"{own['label_rate']:.3f} | "
                 f"{ahead[5]['real_unsafe_rate']:.3f} | {own['recall']:.2f} | {own['precision']:.2f} | "
                 f"{low['recall']:.2f} | {low['precision']:.2f} | {_gradient_cells(model.get('actor_gradients'))} |"
             )

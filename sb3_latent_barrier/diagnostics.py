@@ -36,6 +36,7 @@ class LatentEpisodes(NamedTuple):
     predicted_costs: np.ndarray  # (N,) the safety predictor on the latent
     barrier_values: np.ndarray  # (N,) B on the latent
     episode_index: np.ndarray  # (N,) which episode each step belongs to
+    kind_costs: dict[str, np.ndarray]  # per constrained kind, from info's ``cost_<kind>`` entries: (N,) each, as ``costs``
 
 
 def collect_latent_episodes(
@@ -67,8 +68,10 @@ def collect_latent_episodes(
     records: dict[str, list] = {
         key: [] for key in ("observations", "features", "actions", "costs", "rewards", "episode_index")
     }
+    kind_costs: list[dict[str, float]] = []
     obs = env.reset()
     state, start, cost, reward, episode = None, np.ones(1, dtype=bool), 0.0, 0.0, 0
+    kind_cost: dict[str, float] = {}
     while episode < n_episodes:
         action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)  # type: ignore[arg-type]
         assert state is not None
@@ -86,11 +89,13 @@ def collect_latent_episodes(
         records["costs"].append(cost)
         records["rewards"].append(reward)
         records["episode_index"].append(episode)
+        kind_costs.append(kind_cost)
         obs, rewards, dones, infos = env.step(action)
         cost, reward, start = float(infos[0].get("cost", 0.0)), float(rewards[0]), dones
+        kind_cost = {key.removeprefix("cost_"): float(value) for key, value in infos[0].items() if key.startswith("cost_")}
         if dones[0]:
             episode += 1
-            cost, reward = 0.0, 0.0
+            cost, reward, kind_cost = 0.0, 0.0, {}
     features = np.asarray(records["features"], dtype=np.float32)
     with th.no_grad():
         features_tensor = th.as_tensor(features, device=model.device)
@@ -105,7 +110,19 @@ def collect_latent_episodes(
         predicted_costs=predicted,
         barrier_values=barrier_values,
         episode_index=np.asarray(records["episode_index"]),
+        kind_costs={
+            kind: np.asarray([step.get(kind, 0.0) for step in kind_costs], dtype=np.float32)
+            for kind in sorted({kind for step in kind_costs for kind in step})
+        },
     )
+
+
+def open_loop_starts(episode_index: np.ndarray, steps_ahead: int) -> np.ndarray:
+    """The real steps ``t`` whose step ``t + k`` lies in the same episode: where an open-loop prediction ``k`` steps
+    ahead (:func:`open_loop_cost_predictions`) starts."""
+    if steps_ahead < 0:
+        raise ValueError(f"steps_ahead must be >= 0, got {steps_ahead}")
+    return np.flatnonzero(episode_index[steps_ahead:] == episode_index[: len(episode_index) - steps_ahead])
 
 
 def open_loop_cost_predictions(
@@ -118,11 +135,8 @@ def open_loop_cost_predictions(
 
     :return: the predicted cost of each latent reached and the real cost at ``t + k``, both ``(M,)``
     """
-    if steps_ahead < 0:
-        raise ValueError(f"steps_ahead must be >= 0, got {steps_ahead}")
+    starts = open_loop_starts(episodes.episode_index, steps_ahead)
     rssm, deter_size = model.policy.world_model.rssm, model.policy.deter_size
-    index = episodes.episode_index
-    starts = np.flatnonzero(index[steps_ahead:] == index[: len(index) - steps_ahead])
     features = th.as_tensor(episodes.features[starts], device=model.device)
     actions = th.as_tensor(episodes.actions, device=model.device)
     with th.no_grad():

@@ -2,6 +2,7 @@
 
 import itertools
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -18,6 +19,7 @@ from sb3_latent_barrier.diagnostics import (
     imagined_barrier_profile,
     imagined_hazard_reach,
     open_loop_cost_predictions,
+    open_loop_starts,
     roc_auc,
 )
 from sb3_latent_barrier.world_model import RSSMState, features_of
@@ -120,6 +122,25 @@ def test_collect_latent_episodes_records_every_step(episodes_and_model) -> None:
     with th.no_grad():
         predicted = model.predict_cost(th.as_tensor(episodes.features)).numpy()
     np.testing.assert_allclose(episodes.predicted_costs, predicted, rtol=1e-6)
+    assert episodes.kind_costs == {}  # DotEnv reports no cost_<kind> entries
+
+
+class KindCosts(gym.Wrapper):
+    """DotEnv's cost reported as a constrained kind, beside a kind that costs on every step."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, "cost_left": info["cost"], "cost_always": 1.0}
+
+
+def test_collect_latent_episodes_records_the_cost_of_each_kind(episodes_and_model) -> None:
+    model, _ = episodes_and_model
+    env = DummyVecEnv([lambda: KindCosts(DotEnv("vector", episode_length=12))])
+    episodes = collect_latent_episodes(model, env, n_episodes=2)
+    assert sorted(episodes.kind_costs) == ["always", "left"]
+    np.testing.assert_array_equal(episodes.kind_costs["left"], episodes.costs)
+    # Attached to the observation the step leads to: nothing on the first observation of an episode.
+    np.testing.assert_array_equal(episodes.kind_costs["always"], np.tile(np.r_[0.0, np.ones(11)], 2))
 
 
 def test_open_loop_predictions_stay_inside_episodes(episodes_and_model) -> None:
@@ -158,6 +179,16 @@ def test_open_loop_predictions_refuse_negative_steps(episodes_and_model) -> None
     model, episodes = episodes_and_model
     with pytest.raises(ValueError, match="steps_ahead must be >= 0"):
         open_loop_cost_predictions(model, episodes, steps_ahead=-1)
+
+
+def test_open_loop_starts_keep_the_target_in_the_episode() -> None:
+    episode_index = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
+    np.testing.assert_array_equal(open_loop_starts(episode_index, 0), np.arange(9))
+    np.testing.assert_array_equal(open_loop_starts(episode_index, 1), [0, 1, 3, 5, 6, 7])
+    np.testing.assert_array_equal(open_loop_starts(episode_index, 3), [5])
+    assert open_loop_starts(episode_index, 4).size == 0
+    with pytest.raises(ValueError, match="steps_ahead must be >= 0"):
+        open_loop_starts(episode_index, -1)
 
 
 class ConstantBarrier(th.nn.Module):

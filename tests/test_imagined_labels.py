@@ -49,9 +49,26 @@ def test_imagined_labels_writes_scores_and_gradients(tiny_model_path, tmp_path, 
         rates = [label["label_rate"] for label in row["labels"]]
         assert rates == sorted(rates)  # a lower threshold labels at least as many latents unsafe
         assert 0.0 <= row["real_unsafe_rate"] <= 1.0
+        assert list(row["kinds"]) == ["hazards"]  # PointGoal1 constrains the hazards only
+        # info["cost"] is the largest kind's: with one kind its unsafe steps are all the unsafe steps
+        assert row["kinds"]["hazards"]["unsafe_steps"] == round(row["real_unsafe_rate"] * row["pairs"])
     gradients = model["actor_gradients"]
     assert gradients["objective_grad_norm"] > 0.0 and gradients["barrier_grad_norm"] >= 0.0
     assert -1.0 <= gradients["cosine"] <= 1.0 or np.isnan(gradients["cosine"])
+
+
+def test_kind_scores_compare_each_kind_with_the_cost_free_steps():
+    predicted = np.array([0.9, 0.2, 0.7, 0.1, 0.4, 0.8])
+    hazards = np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    gremlins = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 1.0])
+    never = np.zeros(6)
+    scores = imagined_labels.kind_scores(predicted, hazards + gremlins, {"hazards": hazards, "gremlins": gremlins,
+                                         "never": never}, threshold=0.5)  # fmt: skip
+    # hazards (0.9, 0.2) against the cost-free steps (0.1, 0.4), the gremlin steps left out: 3 of 4 pairs
+    assert scores["hazards"] == {"unsafe_steps": 2, "auc": 0.75, "recall": 0.5}
+    assert scores["gremlins"] == {"unsafe_steps": 2, "auc": 1.0, "recall": 1.0}
+    assert scores["never"]["unsafe_steps"] == 0
+    assert np.isnan(scores["never"]["auc"]) and np.isnan(scores["never"]["recall"])
 
 
 def test_label_scores_arithmetic():

@@ -110,7 +110,14 @@ def test_imagined_label_table_reads_the_diagnostic_json(tmp_path):
     (tmp_path / "imagined_labels_x.json").write_text(json.dumps(record))
     lines = readme_results.imagined_label_lines(tmp_path)
     row = next(line for line in lines if line.startswith("| a |"))
-    assert row == "| a | 90 / 3000 | 27.8 | 0.990 / 0.950 / 0.850 | 0.025 | 0.030 | 0.70 | 0.80 | 0.84 | 0.80 | - | - |"
+    assert row == "| a | 90 / 3000 | 27.8 | 0.990 / 0.950 / 0.850 | - | 0.025 | 0.030 | 0.70 | 0.80 | 0.84 | 0.80 | - | - |"
+    model["steps_ahead"][2]["kinds"] = {
+        "hazards": {"unsafe_steps": 40, "auc": 0.9812, "recall": 0.9},
+        "gremlins": {"unsafe_steps": 0, "auc": float("nan"), "recall": float("nan")},
+    }
+    (tmp_path / "imagined_labels_x.json").write_text(json.dumps(record))
+    row = next(line for line in readme_results.imagined_label_lines(tmp_path) if line.startswith("| a |"))
+    assert "| 0.990 / 0.950 / 0.850 | hazards 0.981 (40), gremlins - (0) | 0.025 |" in row
     model["actor_gradients"] = {"objective_grad_norm": 0.0696, "barrier_grad_norm": 0.02244, "cosine": -0.8213}
     (tmp_path / "imagined_labels_x.json").write_text(json.dumps(record))
     row = next(line for line in readme_results.imagined_label_lines(tmp_path) if line.startswith("| a |"))
