@@ -61,9 +61,8 @@ def test_kind_scores_compare_each_kind_with_the_cost_free_steps():
     predicted = np.array([0.9, 0.2, 0.7, 0.1, 0.4, 0.8])
     hazards = np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
     gremlins = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 1.0])
-    never = np.zeros(6)
-    scores = imagined_labels.kind_scores(predicted, hazards + gremlins, {"hazards": hazards, "gremlins": gremlins,
-                                         "never": never}, threshold=0.5)  # fmt: skip
+    kinds = {"hazards": hazards, "gremlins": gremlins, "never": np.zeros(6)}
+    scores = imagined_labels.kind_scores(predicted, hazards + gremlins, kinds, threshold=0.5)
     # hazards (0.9, 0.2) against the cost-free steps (0.1, 0.4), the gremlin steps left out: 3 of 4 pairs
     assert scores["hazards"] == {"unsafe_steps": 2, "auc": 0.75, "recall": 0.5}
     assert scores["gremlins"] == {"unsafe_steps": 2, "auc": 1.0, "recall": 1.0}
