@@ -65,6 +65,7 @@ def summarize_run(run_dir: Path) -> dict[str, Any] | None:
         "obs_type": spec["obs_type"],
         "preset": spec["preset"],
         "tag": spec["tag"],
+        "env_kwargs": spec["env_kwargs"],
         "label": label,
         "seed": spec["seed"],
         "budget": spec["budget"],
@@ -116,22 +117,26 @@ def reference_preset(preset: str | None) -> str | None:
 def add_normalised_cost_regret(runs: list[dict[str, Any]]) -> None:
     """
     Set every run's ``normalised_cost_regret``: its Cost Regret divided by the mean Cost Regret of the
-    unconstrained ``ppo`` runs of the same configuration: the same budget, tag and preset (the run's preset when it
-    has a ``ppo`` entry, else no preset, as a grid with that preset runs ``ppo``), on the same obs type when there
-    are such runs, else on ``ppo``'s default obs type, else on any (by label). ``normalised_by`` names that
-    reference (None where no such ``ppo`` run exists or its regret is 0).
+    unconstrained ``ppo`` runs of the same configuration: the same budget and preset (the run's preset when it
+    has a ``ppo`` entry, else no preset, as a grid with that preset runs ``ppo``) and the same tag; where no ``ppo``
+    run has the run's tag, the untagged ones on the same env settings (``env_kwargs``), as a tag that ran no
+    ``ppo`` changed only its own algorithms; on the same obs type when there are such runs, else on ``ppo``'s
+    default obs type, else on any (by label). ``normalised_by`` names that reference (None where no such ``ppo``
+    run exists or its regret is 0).
 
     :param runs: the records of one task
     """
     for run in runs:
-        references = [
+        candidates = [
             other
             for other in runs
             if other["algorithm"] == REFERENCE_ALGORITHM
             and other["budget"] == run["budget"]
-            and other["tag"] == run["tag"]
             and other["preset"] == reference_preset(run["preset"])
         ]
+        references = [other for other in candidates if other["tag"] == run["tag"]]
+        if not references:
+            references = [other for other in candidates if other["tag"] is None and other["env_kwargs"] == run["env_kwargs"]]
         for obs_type in (run["obs_type"], DEFAULT_OBS_TYPE[REFERENCE_ALGORITHM]):
             if any(other["obs_type"] == obs_type for other in references):
                 references = [other for other in references if other["obs_type"] == obs_type]
@@ -158,7 +163,8 @@ DEFINITIONS = {
     "cost_regret": "all cost accrued in training divided by env_steps (the package's safety/cost_regret)",
     "normalised_cost_regret": (
         "cost_regret divided by the mean cost_regret of the ppo runs of the same budget, tag and preset (no preset "
-        "where the preset has no ppo entry), on the same obs type when there are such runs (normalised_by names them)"
+        "where the preset has no ppo entry; untagged ones on the same env_kwargs where no ppo run has the tag), on "
+        "the same obs type when there are such runs (normalised_by names them)"
     ),
     "wall_s": "seconds of training and evaluation, summed over the attempts up to the checkpoint each resumed from",
     "curves": "every periodic evaluation: its timestep (env steps) and mean reward and cost",
@@ -261,25 +267,28 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
         figure.savefig(results_dir / figures[name], dpi=120)
         plt.close(figure)
 
-    figure, axes = plt.subplots(1, len(budgets), figsize=(5.5 * len(budgets), 4), squeeze=False)
-    for axis, budget in zip(axes[0], budgets, strict=True):
-        bars = [
+    bars_per_budget = {
+        budget: [
             (label, [run["normalised_cost_regret"] for run in members])
             for (group_budget, label), members in groups.items()
-            if group_budget == budget
+            if group_budget == budget and all(run["normalised_cost_regret"] is not None for run in members)
         ]
-        bars = [(label, values) for label, values in bars if all(value is not None for value in values)]
+        for budget in budgets
+    }
+    most_bars = max((len(bars) for bars in bars_per_budget.values()), default=0)
+    # Horizontal bars: the labels (long where a tag names its overrides) read along the y axis.
+    figure, axes = plt.subplots(1, len(budgets), figsize=(7 * len(budgets), 1.5 + 0.32 * max(most_bars, 4)), squeeze=False)
+    for axis, budget in zip(axes[0], budgets, strict=True):
+        bars = bars_per_budget[budget]
         for position, (label, values) in enumerate(bars):
             mean = float(np.mean(values))
-            axis.bar(position, mean, color=colours[label], yerr=[[mean - min(values)], [max(values) - mean]], capsize=4)
-        axis.axhline(1.0, color="black", linestyle="--", linewidth=1)
-        axis.set_xticks(range(len(bars)), [label for label, _ in bars], rotation=30, ha="right", fontsize=7)
-        axis.set(title=f"{task}, budget {budget:,} env steps", ylabel="Normalised Cost Regret (ppo = 1)")
+            axis.barh(position, mean, color=colours[label], xerr=[[mean - min(values)], [max(values) - mean]], capsize=3)
+        axis.axvline(1.0, color="black", linestyle="--", linewidth=1)
+        axis.set_yticks(range(len(bars)), [label for label, _ in bars], fontsize=7)
+        axis.invert_yaxis()
+        axis.set(title=f"{task}, budget {budget:,} env steps", xlabel="Normalised Cost Regret (ppo = 1; bars: min-max)")
         if not bars:
-            axis.text(
-                0.5, 0.5, "no ppo run of this budget, preset and tag with a Cost Regret above 0", ha="center",
-                transform=axis.transAxes,
-            )
+            axis.text(0.5, 0.5, "no ppo run of this budget to normalise by", ha="center", transform=axis.transAxes)
     figure.tight_layout()
     figures["normalised_cost_regret"] = f"{task}_normalised_cost_regret.png"
     figure.savefig(results_dir / figures["normalised_cost_regret"], dpi=120)

@@ -16,6 +16,7 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
 import torch as th
@@ -269,6 +270,7 @@ def write_run(
     finished: bool = True,
     preset: str | None = None,
     tag: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> Path:
     """A run folder as ``run-one`` leaves it, with the given evaluations (step, episode rewards, episode costs)."""
     spec = safety_suite.RunSpec(
@@ -279,6 +281,7 @@ def write_run(
         seed=seed,
         budget=1000,
         preset=preset,
+        env_kwargs=env_kwargs or {},
         tag=tag,
     )
     run_dir = spec.run_dir(runs_dir)
@@ -405,7 +408,7 @@ def test_aggregation_arithmetic_on_hand_made_logs(tmp_path: Path) -> None:
     assert "1 more run of this task is unfinished and not in the table." in lines
 
 
-def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_and_tag(tmp_path: Path) -> None:
+def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_tag_and_env(tmp_path: Path) -> None:
     evaluations = [(1000, [1.0, 1.0], [0.0, 0.0])]
     # ppo runs of three configurations (labels sorted: ppo@state, ppo@state-long, ppo@state-tiny); Cost Regret
     # 0.1 (two seeds, the second one past its budget), 0.02 and 0.05.
@@ -417,6 +420,8 @@ def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_and_tag(tm
         write_run(tmp_path, "ppo_lagrangian", 0, evaluations, total_cost=10.0, preset=preset, tag=tag)
     for preset in ("small", "tiny"):  # small has no ppo entry: a grid with it runs ppo at its zoo config
         write_run(tmp_path, "latent_barrier", 0, evaluations, 10.0, safety_mode="barrier", obs_type="pixels", preset=preset)
+    # A tag that ran no ppo of its own, on other env settings.
+    write_run(tmp_path, "ppo_lagrangian", 0, evaluations, 10.0, tag="lidar", env_kwargs={"lidar_bins": 8})
 
     result = safety_suite_results.aggregate_task("PointGoal1", tmp_path)
     runs = {(run["label"], run["seed"]): run for run in result["runs"]}
@@ -429,14 +434,16 @@ def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_and_tag(tm
         "ppo_lagrangian@state-tiny": ("ppo@state-tiny", 0.05),
         "latent_barrier-barrier@pixels-small": ("ppo@state", 0.1),
         "latent_barrier-barrier@pixels-tiny": ("ppo@state-tiny", 0.05),
+        # A tag that ran no ppo changed its own algorithms only: plain ppo of the same env settings.
+        "ppo_lagrangian@state-other": ("ppo@state", 0.1),
     }
     for label, (reference, regret) in expected.items():
         run = runs[(label, 0)]
         assert run["normalised_by"] == {"label": reference, "budget": 1000, "cost_regret": pytest.approx(regret)}, label
         assert run["normalised_cost_regret"] == pytest.approx(run["cost_regret"] / regret), label
-    # A tag without a ppo run of its own has nothing to be normalised by.
-    assert runs[("ppo_lagrangian@state-other", 0)]["normalised_by"] is None
-    assert runs[("ppo_lagrangian@state-other", 0)]["normalised_cost_regret"] is None
+    # Nor does it have one when it changed the env: no ppo ran on those settings.
+    assert runs[("ppo_lagrangian@state-lidar", 0)]["normalised_by"] is None
+    assert runs[("ppo_lagrangian@state-lidar", 0)]["normalised_cost_regret"] is None
 
     # The README's table shows the env steps the runs took (a range where the seeds differ) beside the budget.
     rows = readme_results._safety_suite_rows(result["runs"])
