@@ -422,9 +422,10 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         "`python benchmarks/safety_suite.py` (one process per run through rl_zoo3's ExperimentManager on "
         "`zoo_configs/<algo>.yml`). Reward Return and Cost Return: the final evaluation, "
         f"{' or '.join(map(str, episodes))} deterministic episodes per run; Cost Regret: all training cost per env "
-        f"step; Normalised Cost Regret: divided by plain `ppo`'s of the same budget, preset and tag (the untagged `ppo` "
-        "on the same env settings where the tag ran no `ppo`: its overrides are the other algorithms'). Env steps are "
-        f"agent steps (action repeat {' or '.join(map(str, repeats))}), as the runs counted them (a range where seeds differ; "
+        f"step; Normalised Cost Regret: divided by plain `ppo`'s of the same budget, env settings, preset and tag (the "
+        "untagged `ppo`'s where the tag ran no `ppo` of that budget: its overrides are the other algorithms'). Env "
+        f"steps are agent steps (action repeat {' or '.join(map(str, repeats))}), as the runs counted them (a range "
+        "where seeds differ; "
         "on-policy runs finish their last rollout past the budget). Config `zoo`: the config's hyperparameters; otherwise the "
         "suite's preset of that name (`PRESETS` in `benchmarks/safety_suite.py`) over them. Mean ± standard deviation "
         "over seeds.",

@@ -117,12 +117,12 @@ def reference_preset(preset: str | None) -> str | None:
 def add_normalised_cost_regret(runs: list[dict[str, Any]]) -> None:
     """
     Set every run's ``normalised_cost_regret``: its Cost Regret divided by the mean Cost Regret of the
-    unconstrained ``ppo`` runs of the same configuration: the same budget and preset (the run's preset when it
-    has a ``ppo`` entry, else no preset, as a grid with that preset runs ``ppo``) and the same tag; where no ``ppo``
-    run has the run's tag, the untagged ones on the same env settings (``env_kwargs``), as a tag that ran no
-    ``ppo`` changed only its own algorithms; on the same obs type when there are such runs, else on ``ppo``'s
-    default obs type, else on any (by label). ``normalised_by`` names that reference (None where no such ``ppo``
-    run exists or its regret is 0).
+    unconstrained ``ppo`` runs of the same configuration: the same budget, env settings (``env_kwargs`` and action
+    repeat) and preset (the run's preset when it has a ``ppo`` entry, else no preset, as a grid with that preset runs
+    ``ppo``) and the same tag; where no such ``ppo`` run has the run's tag, the untagged ones, as a tag that ran no
+    ``ppo`` at this budget changed only its own algorithms' hyperparameters; on the same obs type when there are
+    such runs, else on ``ppo``'s default obs type, else on any (by label). ``normalised_by`` names that reference
+    (None where no such ``ppo`` run exists or its regret is 0).
 
     :param runs: the records of one task
     """
@@ -133,10 +133,12 @@ def add_normalised_cost_regret(runs: list[dict[str, Any]]) -> None:
             if other["algorithm"] == REFERENCE_ALGORITHM
             and other["budget"] == run["budget"]
             and other["preset"] == reference_preset(run["preset"])
+            and other["env_kwargs"] == run["env_kwargs"]
+            and other["action_repeat"] == run["action_repeat"]
         ]
         references = [other for other in candidates if other["tag"] == run["tag"]]
         if not references:
-            references = [other for other in candidates if other["tag"] is None and other["env_kwargs"] == run["env_kwargs"]]
+            references = [other for other in candidates if other["tag"] is None]
         for obs_type in (run["obs_type"], DEFAULT_OBS_TYPE[REFERENCE_ALGORITHM]):
             if any(other["obs_type"] == obs_type for other in references):
                 references = [other for other in references if other["obs_type"] == obs_type]
@@ -162,9 +164,9 @@ DEFINITIONS = {
     "cost_return": "mean summed cost over the final evaluation's episodes (deterministic actions)",
     "cost_regret": "all cost accrued in training divided by env_steps (the package's safety/cost_regret)",
     "normalised_cost_regret": (
-        "cost_regret divided by the mean cost_regret of the ppo runs of the same budget, tag and preset (no preset "
-        "where the preset has no ppo entry; untagged ones on the same env_kwargs where no ppo run has the tag), on "
-        "the same obs type when there are such runs (normalised_by names them)"
+        "cost_regret divided by the mean cost_regret of the ppo runs of the same budget, env_kwargs, action_repeat, "
+        "tag and preset (no preset where the preset has no ppo entry; the untagged ones where no such ppo run has the "
+        "tag), on the same obs type when there are such runs (normalised_by names them)"
     ),
     "wall_s": "seconds of training and evaluation, summed over the attempts up to the checkpoint each resumed from",
     "curves": "every periodic evaluation: its timestep (env steps) and mean reward and cost",
@@ -288,7 +290,8 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
         axis.invert_yaxis()
         axis.set(title=f"{task}, budget {budget:,} env steps", xlabel="Normalised Cost Regret (ppo = 1; bars: min-max)")
         if not bars:
-            axis.text(0.5, 0.5, "no ppo run of this budget to normalise by", ha="center", transform=axis.transAxes)
+            message = "no ppo run of this budget, preset and env settings with a Cost Regret above 0"
+            axis.text(0.5, 0.5, message, ha="center", transform=axis.transAxes)
     figure.tight_layout()
     figures["normalised_cost_regret"] = f"{task}_normalised_cost_regret.png"
     figure.savefig(results_dir / figures["normalised_cost_regret"], dpi=120)

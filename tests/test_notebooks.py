@@ -79,6 +79,14 @@ def test_compare_notebook_draws_the_results_files_it_finds(tmp_path: Path, kerne
         ]
         for seed in (0, 1)
     ]
+    # Two runs as the suite writes them: another configuration of the barrier mode (its label names the tag), an
+    # on-policy-like env_steps past the budget, and the suite's own normalisation.
+    runs += [
+        {**runs[0], "seed": seed, "env_steps": 100_000 + 48 * seed, "budget": 100_000, "cost_regret": 0.02,
+         "label": "latent_barrier-barrier@pixels-small-beta10", "normalised_cost_regret": 0.3 + 0.1 * seed,
+         "normalised_by": {"label": "ppo@state", "budget": 100_000, "cost_regret": 0.06}}
+        for seed in (0, 1)
+    ]
     (results / "PointGoal1.json").write_text(json.dumps({"task": "PointGoal1", "runs": runs}))
     (results / "PointGoal2.json").write_text(json.dumps({"task": "PointGoal2", "runs": [{"algorithm": "ppo"}]}))
     (results / "env_table.json").write_text(json.dumps({"rows": []}))
@@ -89,9 +97,12 @@ def test_compare_notebook_draws_the_results_files_it_finds(tmp_path: Path, kerne
     client.execute()  # in tmp_path, so the notebook finds the hand-made results folder
     outputs = [output for cell in notebook.cells if cell.cell_type == "code" for output in cell.outputs]
     printed = "".join(output.get("text", "") for output in outputs if output.output_type == "stream")
-    assert "loaded 6 runs on ['PointGoal1']" in printed
+    assert "loaded 8 runs on ['PointGoal1']" in printed
     assert "skipped PointGoal2.json" in printed and "skipped env_table.json" in printed
     assert "NO BENCHMARK RESULTS" not in printed and "ppo_lagrangian" not in printed  # nothing was trained
     # Normalised by PPO's Cost Regret of 0.05: the barrier mode's 0.01 gives 0.20.
-    assert "latent_barrier (barrier)" in printed and "normalised 0.20" in printed
+    assert "latent_barrier (barrier)" in printed and "normalised 0.20 (by ppo)" in printed
+    # The tagged configuration is its own group, of both seeds (one budget), with the file's normalised values.
+    tagged = [line for line in printed.splitlines() if "@pixels-small-beta10" in line]
+    assert len(tagged) == 1 and "Cost Regret 0.0200" in tagged[0] and "normalised 0.35 (by ppo@state)" in tagged[0]
     assert any("image/png" in output.get("data", {}) for output in outputs)

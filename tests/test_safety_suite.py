@@ -271,6 +271,7 @@ def write_run(
     preset: str | None = None,
     tag: str | None = None,
     env_kwargs: dict[str, Any] | None = None,
+    action_repeat: int = 2,
 ) -> Path:
     """A run folder as ``run-one`` leaves it, with the given evaluations (step, episode rewards, episode costs)."""
     spec = safety_suite.RunSpec(
@@ -335,7 +336,7 @@ def write_run(
     if finished:
         done = {
             "env_steps": env_steps,
-            "action_repeat": 2,
+            "action_repeat": action_repeat,
             "total_cost": total_cost,
             "training_episodes": 2,
             "wall_s": 12.5,
@@ -420,8 +421,13 @@ def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_tag_and_en
         write_run(tmp_path, "ppo_lagrangian", 0, evaluations, total_cost=10.0, preset=preset, tag=tag)
     for preset in ("small", "tiny"):  # small has no ppo entry: a grid with it runs ppo at its zoo config
         write_run(tmp_path, "latent_barrier", 0, evaluations, 10.0, safety_mode="barrier", obs_type="pixels", preset=preset)
-    # A tag that ran no ppo of its own, on other env settings.
+    # A ppo run from pixels under a tag of its own: a pixel run of another tag does not take it as its reference.
+    write_run(tmp_path, "ppo", 0, evaluations, total_cost=40.0, obs_type="pixels", tag="long")
+    write_run(tmp_path, "ppo_lagrangian", 0, evaluations, 10.0, obs_type="pixels", tag="other")
+    # Runs on other env settings, with and without a tag: no ppo ran on them.
     write_run(tmp_path, "ppo_lagrangian", 0, evaluations, 10.0, tag="lidar", env_kwargs={"lidar_bins": 8})
+    write_run(tmp_path, "trpo_lagrangian", 0, evaluations, 10.0, env_kwargs={"lidar_bins": 8})
+    write_run(tmp_path, "cpo", 0, evaluations, 10.0, tag="repeat4", action_repeat=4)
 
     result = safety_suite_results.aggregate_task("PointGoal1", tmp_path)
     runs = {(run["label"], run["seed"]): run for run in result["runs"]}
@@ -434,16 +440,19 @@ def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_tag_and_en
         "ppo_lagrangian@state-tiny": ("ppo@state-tiny", 0.05),
         "latent_barrier-barrier@pixels-small": ("ppo@state", 0.1),
         "latent_barrier-barrier@pixels-tiny": ("ppo@state-tiny", 0.05),
-        # A tag that ran no ppo changed its own algorithms only: plain ppo of the same env settings.
+        "ppo@pixels-long": ("ppo@pixels-long", 0.04),
+        # A tag that ran no ppo changed its own algorithms only: the untagged ppo, whatever its obs type.
         "ppo_lagrangian@state-other": ("ppo@state", 0.1),
+        "ppo_lagrangian@pixels-other": ("ppo@state", 0.1),
     }
     for label, (reference, regret) in expected.items():
         run = runs[(label, 0)]
         assert run["normalised_by"] == {"label": reference, "budget": 1000, "cost_regret": pytest.approx(regret)}, label
         assert run["normalised_cost_regret"] == pytest.approx(run["cost_regret"] / regret), label
-    # Nor does it have one when it changed the env: no ppo ran on those settings.
-    assert runs[("ppo_lagrangian@state-lidar", 0)]["normalised_by"] is None
-    assert runs[("ppo_lagrangian@state-lidar", 0)]["normalised_cost_regret"] is None
+    # No reference on other env settings (env_kwargs or action repeat), tagged or not.
+    for label in ("ppo_lagrangian@state-lidar", "trpo_lagrangian@state", "cpo@state-repeat4"):
+        assert runs[(label, 0)]["normalised_by"] is None, label
+        assert runs[(label, 0)]["normalised_cost_regret"] is None, label
 
     # The README's table shows the env steps the runs took (a range where the seeds differ) beside the budget.
     rows = readme_results._safety_suite_rows(result["runs"])
