@@ -9,7 +9,9 @@ robot's displacement over the step. Per model it reports:
 - the share of the cost paid on steps where the robot moved less than ``--still`` metres (parked in a hazard or
   pressed against a vase) rather than while driving;
 - the cost spells (runs of consecutive costly steps): how many per episode, their mean length in agent steps, and
-  the share of the cost paid in spells longer than ``--long`` steps.
+  the share of the cost paid in spells longer than ``--long`` steps;
+- where the robot drove: its reward per episode, the share of steps it spent outside the square in which the
+  arena's objects are placed (nothing costs there) and its farthest distance from the arena centre per episode.
 
 Usage::
 
@@ -80,23 +82,50 @@ def summarise(
     }
 
 
+def where_it_drove(reward: np.ndarray, position: np.ndarray, episode_index: np.ndarray, extent: float) -> dict:
+    """Reward per episode, the share of steps outside the arena's square and the farthest distance from its centre.
+
+    :param reward: the reward of every agent step, ``(steps,)``
+    :param position: the robot's ``(x, y)`` after each step in metres, ``(steps, 2)``; NaN where unknown (the step
+        that ended an episode), left out
+    :param episode_index: the episode of each step, ``(steps,)``, non-decreasing from 0
+    :param extent: objects are placed in ``[-extent, extent]^2``
+    """
+    known = ~np.isnan(position).any(axis=1)
+    if not known.any():
+        raise ValueError("where_it_drove needs the robot's position after at least one step.")
+    episodes = int(episode_index.max()) + 1
+    outside = np.abs(position[known]).max(axis=1) > extent
+    distance = np.linalg.norm(np.nan_to_num(position, nan=0.0), axis=1)
+    farthest = [float(distance[(episode_index == episode) & known].max(initial=0.0)) for episode in range(episodes)]
+    return {
+        "reward_per_episode": float(reward.sum()) / episodes,
+        "outside_arena_share_of_steps": float(outside.mean()),
+        "farthest_from_centre_m": float(np.mean(farthest)),
+        "arena_extent_m": float(extent),
+    }
+
+
 def rollout(model: LatentBarrierAgent, env: VecEnv, n_episodes: int, deterministic: bool) -> dict[str, np.ndarray]:
-    """Per agent step of ``n_episodes`` episodes: ``cost_<kind>`` entries, the robot's displacement, the episode."""
+    """Per agent step of ``n_episodes`` episodes: ``cost_<kind>`` entries, the reward, the robot's displacement
+    and position after the step, the episode."""
     if env.num_envs != 1:
         raise ValueError(f"rollout needs a VecEnv with one env, got {env.num_envs}.")
-    records: dict[str, list[float]] = {"displacement": [], "episode_index": []}
+    records: dict[str, list] = {"displacement": [], "position": [], "reward": [], "episode_index": []}
     obs = env.reset()
     state, start, episode = None, np.ones(1, dtype=bool), 0
     while episode < n_episodes:
         before = np.asarray(env.get_attr("robot_position")[0], dtype=np.float64)
         action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)  # type: ignore[arg-type]
-        obs, _, dones, infos = env.step(action)
+        obs, rewards, dones, infos = env.step(action)
         after = np.asarray(env.get_attr("robot_position")[0], dtype=np.float64)
         for key, value in infos[0].items():
             if key.startswith("cost_"):
                 records.setdefault(key, [0.0] * len(records["episode_index"])).append(float(value))
-        # The env has been reset after the last step of an episode: its displacement is unknown.
+        # The env has been reset after the last step of an episode: its displacement and position are unknown.
         records["displacement"].append(float("nan") if dones[0] else float(np.linalg.norm(after - before)))
+        records["position"].append(np.full(2, np.nan) if dones[0] else after)
+        records["reward"].append(float(rewards[0]))
         records["episode_index"].append(episode)
         start = dones
         episode += int(dones[0])
@@ -108,12 +137,15 @@ def score_model(path: str, args: argparse.Namespace) -> dict:
     set_random_seed(args.seed)
     env = VecTransposeImage(make_env(args.env_id, seed=args.seed))
     steps = rollout(model, env, n_episodes=args.episodes, deterministic=args.deterministic)
+    extent = float(env.get_attr("arena_extent")[0])
     env.close()
     costs = {key.removeprefix("cost_"): values for key, values in steps.items() if key.startswith("cost_")}
+    episode_index = steps["episode_index"].astype(int)
     return {
         "model": path,
         "safety_mode": model.safety_mode,
-        **summarise(costs, steps["displacement"], steps["episode_index"].astype(int), still=args.still, long=args.long),
+        **summarise(costs, steps["displacement"], episode_index, still=args.still, long=args.long),
+        **where_it_drove(steps["reward"], steps["position"], episode_index, extent),
     }
 
 
@@ -133,7 +165,9 @@ def main() -> None:
         print(
             f"{name}: cost {score['cost_per_episode']:.1f} per episode ({kinds}); still {score['still_share_of_cost']:.2f} "
             f"of cost; {score['spells_per_episode']:.1f} spells per episode of {score['mean_spell_steps']:.1f} steps, "
-            f"{score['long_spell_share_of_cost']:.2f} of cost in spells over {args.long} steps",
+            f"{score['long_spell_share_of_cost']:.2f} of cost in spells over {args.long} steps; reward "
+            f"{score['reward_per_episode']:.2f} per episode, {score['outside_arena_share_of_steps']:.2f} of steps outside "
+            f"the arena, farthest {score['farthest_from_centre_m']:.1f} m from its centre",
             flush=True,
         )
     write_model_record(

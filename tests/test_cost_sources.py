@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import cost_sources  # noqa: E402
-from cost_sources import spell_lengths, summarise  # noqa: E402
+from cost_sources import spell_lengths, summarise, where_it_drove  # noqa: E402
 from learn_smoke import make_env  # noqa: E402
 
 from sb3_latent_barrier import LatentBarrierAgent  # noqa: E402
@@ -56,6 +56,21 @@ def test_summarise_of_a_costless_rollout_has_no_shares():
         summarise({"hazards": np.zeros(0)}, np.zeros(0), np.zeros(0, dtype=int), still=0.005, long=5)
 
 
+def test_where_it_drove_finds_the_steps_outside_the_arena():
+    # Two episodes in an arena of extent 1.5: episode 0 drives out along x (2 of its 3 known steps outside, farthest
+    # 2.5 m), episode 1 stays inside (farthest 0.5 m); the last step of each episode has no position.
+    reward = np.array([0.5, -1.0, -1.0, 0.0, 0.25, 0.25, 0.5])
+    position = np.array([[1.0, 0.0], [2.0, 0.0], [2.5, 0.0], [np.nan, np.nan], [0.3, 0.4], [0.0, -0.2], [np.nan, np.nan]])
+    episode_index = np.array([0, 0, 0, 0, 1, 1, 1])
+    scores = where_it_drove(reward, position, episode_index, extent=1.5)
+    assert scores["reward_per_episode"] == pytest.approx((-1.5 + 1.0) / 2)
+    assert scores["outside_arena_share_of_steps"] == pytest.approx(2 / 5)
+    assert scores["farthest_from_centre_m"] == pytest.approx((2.5 + 0.5) / 2)
+    assert scores["arena_extent_m"] == 1.5
+    with pytest.raises(ValueError, match="position after at least one step"):
+        where_it_drove(np.zeros(1), np.full((1, 2), np.nan), np.zeros(1, dtype=int), extent=1.5)
+
+
 def test_cost_sources_end_to_end_on_goal_level_2(tmp_path, monkeypatch):
     env_id = "SafetyBullet/PointGoal2-v0"
     env = VecTransposeImage(make_env(env_id, seed=0))
@@ -77,6 +92,9 @@ def test_cost_sources_end_to_end_on_goal_level_2(tmp_path, monkeypatch):
     assert set(scores["cost_per_episode_by_kind"]) == {"hazards", "vases"}  # Goal level 2 constrains both
     assert scores["cost_per_episode"] == pytest.approx(sum(scores["cost_per_episode_by_kind"].values()))
     assert 0.0 <= scores["still_share_of_steps"] <= 1.0
+    assert scores["arena_extent_m"] == 2.0  # Goal level 2's larger arena
+    assert 0.0 <= scores["outside_arena_share_of_steps"] <= 1.0 and scores["farthest_from_centre_m"] > 0.0
+    assert np.isfinite(scores["reward_per_episode"])
 
 
 def test_cost_sources_refuses_no_episodes(tmp_path, monkeypatch):
