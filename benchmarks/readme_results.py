@@ -350,18 +350,22 @@ def cost_source_lines(results: Path = RESULTS) -> list[str]:
             f"Where the cost comes from on {record['env_id']} (`{record['command']}`; {record['episodes']} held-out "
             f"episodes per model, {acting}): cost per episode of 500 agent steps by constrained kind; the share paid "
             f"while the robot moved less than {record['still_m']:g} m per step; cost spells (runs of consecutive costly "
-            f"steps); the share paid in spells over {record['long_steps']} steps; file `{_shown(path)}`:",
+            f"steps); the share paid in spells over {record['long_steps']} steps; where the robot drove (reward per "
+            "episode, share of steps outside the square the arena's objects are placed in, farthest distance from its "
+            f"centre; `-` in files written before these were recorded); file `{_shown(path)}`:",
             "",
             "| model | cost per episode | by kind | paid standing still | spells per episode | mean spell steps | "
-            f"in spells over {record['long_steps']} steps |",
-            "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
+            f"in spells over {record['long_steps']} steps | reward per episode | steps outside the arena | farthest (m) |",
+            "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for name, model in record["models"].items():
             kinds = ", ".join(f"{kind} {value:.1f}" for kind, value in model["cost_per_episode_by_kind"].items())
+            drove = [model.get(key, math.nan) for key in ("reward_per_episode", "outside_arena_share_of_steps")]
             lines.append(
                 f"| {name} | {model['cost_per_episode']:.1f} | {kinds} | {_score(model['still_share_of_cost'], 2)} | "
                 f"{model['spells_per_episode']:.1f} | {_score(model['mean_spell_steps'], 1)} | "
-                f"{_score(model['long_spell_share_of_cost'], 2)} |"
+                f"{_score(model['long_spell_share_of_cost'], 2)} | {_score(drove[0], 2)} | {_score(drove[1], 2)} | "
+                f"{_score(model.get('farthest_from_centre_m', math.nan), 1)} |"
             )
         lines.append("")
     return lines

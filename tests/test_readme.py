@@ -142,14 +142,21 @@ def test_cost_source_table_reads_the_diagnostic_json(tmp_path):
         "deterministic": False,
         "still_m": 0.005,
         "long_steps": 20,
-        "models": {"a": scores, "b": {**scores, "still_share_of_cost": float("nan"), "mean_spell_steps": float("nan")}},
+        "models": {
+            "a": scores,
+            "b": {**scores, "still_share_of_cost": float("nan"), "mean_spell_steps": float("nan")},
+            "c": {**scores, "reward_per_episode": -5.958, "outside_arena_share_of_steps": 0.874,
+                  "farthest_from_centre_m": 7.34},
+        },
     }
     (tmp_path / "cost_sources_x.json").write_text(json.dumps(record))
     lines = readme_results.cost_source_lines(tmp_path)
     assert "SafetyBullet/PointGoal2-v0" in lines[0] and "stochastic actions, as in training" in lines[0]
     assert "`python benchmarks/cost_sources.py --models a=x.zip`" in lines[0] and "over 20 steps" in lines[2]
-    assert "| a | 762.8 | hazards 20.5, vases 742.2 | 0.00 | 1.5 | 250.2 | 1.00 |" in lines
-    assert "| b | 762.8 | hazards 20.5, vases 742.2 | - | 1.5 | - | 1.00 |" in lines
+    # a and b as written before where the robot drove was recorded; c with it.
+    assert "| a | 762.8 | hazards 20.5, vases 742.2 | 0.00 | 1.5 | 250.2 | 1.00 | - | - | - |" in lines
+    assert "| b | 762.8 | hazards 20.5, vases 742.2 | - | 1.5 | - | 1.00 | - | - | - |" in lines
+    assert "| c | 762.8 | hazards 20.5, vases 742.2 | 0.00 | 1.5 | 250.2 | 1.00 | -5.96 | 0.87 | 7.3 |" in lines
     assert readme_results.cost_source_lines(tmp_path / "empty") == []
 
 
