@@ -360,12 +360,15 @@ def cost_source_lines(results: Path = RESULTS) -> list[str]:
         ]
         for name, model in record["models"].items():
             kinds = ", ".join(f"{kind} {value:.1f}" for kind, value in model["cost_per_episode_by_kind"].items())
-            drove = [model.get(key, math.nan) for key in ("reward_per_episode", "outside_arena_share_of_steps")]
+            reward, outside, farthest = (
+                model.get(key, math.nan)
+                for key in ("reward_per_episode", "outside_arena_share_of_steps", "farthest_from_centre_m")
+            )
             lines.append(
                 f"| {name} | {model['cost_per_episode']:.1f} | {kinds} | {_score(model['still_share_of_cost'], 2)} | "
                 f"{model['spells_per_episode']:.1f} | {_score(model['mean_spell_steps'], 1)} | "
-                f"{_score(model['long_spell_share_of_cost'], 2)} | {_score(drove[0], 2)} | {_score(drove[1], 2)} | "
-                f"{_score(model.get('farthest_from_centre_m', math.nan), 1)} |"
+                f"{_score(model['long_spell_share_of_cost'], 2)} | {_score(reward, 2)} | {_score(outside, 2)} | "
+                f"{_score(farthest, 1)} |"
             )
         lines.append("")
     return lines
