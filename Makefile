@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-all lint type bench clean
+.PHONY: install demo test test-all lint format type bench clean
 
 $(STAMP): setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,8 +26,14 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
+LINT_PATHS := sb3_latent_barrier envs_bullet tests benchmarks
+
 lint: $(STAMP)
-	$(BIN)/ruff check sb3_latent_barrier envs_bullet tests benchmarks
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/ruff format --check $(LINT_PATHS)
+
+format: $(STAMP)
+	$(BIN)/ruff format $(LINT_PATHS)
 
 type: $(STAMP)
 	$(BIN)/mypy sb3_latent_barrier envs_bullet

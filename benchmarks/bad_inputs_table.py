@@ -91,7 +91,7 @@ def build_table(module: ModuleType) -> tuple[str, list[str]]:
         f"{len(module.CASES)} cases: {counts['clear']} clear, {counts['unclear']} unclear, {counts['none']} none.",
         "",
         "Out-of-range actions to the SafetyBullet envs are not an error: they are clipped to `[-1, 1]`;",
-        "an env without `info[\"cost\"]` warns once and trains with cost 0.",
+        'an env without `info["cost"]` warns once and trains with cost 0.',
         "",
         "| case | bad input | error type | message (first line) | verdict |",
         "| --- | --- | --- | --- | --- |",

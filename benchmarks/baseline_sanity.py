@@ -153,9 +153,8 @@ def main() -> None:
     report: dict[str, Any] = {
         "env": ENV_ID,
         "obs_type": "state",
-        "command": "python benchmarks/baseline_sanity.py " + " ".join(
-            f"--{key.replace('_', '-')} {value}" for key, value in vars(args).items()
-        ),
+        "command": "python benchmarks/baseline_sanity.py "
+        + " ".join(f"--{key.replace('_', '-')} {value}" for key, value in vars(args).items()),
         "machine": {"cpu_count": os.cpu_count(), "torch_threads": args.threads, "platform": platform.platform()},
         "hyperparameters": {**hyperparams, "n_envs": args.n_envs, "seed": args.seed, "cost_limit": args.cost_limit},
         "runs": {},

@@ -129,8 +129,11 @@ def measure_group(group: str, args: argparse.Namespace) -> dict[str, Any]:
         "speedup": eager_median / compiled_median,
         "updates_to_repay": compile_s / saving if saving > 0 else None,
     }
-    print(f"{group}: compile {compile_s:.1f} s, eager {eager_median:.3f} s, compiled {compiled_median:.3f} s, "
-          f"speedup {entry['speedup']:.3f}", flush=True)
+    print(
+        f"{group}: compile {compile_s:.1f} s, eager {eager_median:.3f} s, compiled {compiled_median:.3f} s, "
+        f"speedup {entry['speedup']:.3f}",
+        flush=True,
+    )
     return entry
 
 

@@ -165,9 +165,7 @@ def main() -> None:
     parser.add_argument(
         "--unsafe-chunk-fraction", type=float, default=0.0, help="share of each batch drawn from chunks with a cost"
     )
-    parser.add_argument(
-        "--seed-action-hold", type=int, default=1, help="agent steps each random seed-phase action is held"
-    )
+    parser.add_argument("--seed-action-hold", type=int, default=1, help="agent steps each random seed-phase action is held")
     parser.add_argument(
         "--random-eval-hold",
         type=int,

@@ -293,9 +293,7 @@ def _gradient_cells(gradients: dict[str, float] | None) -> str:
     """``|grad -J| / |grad beta L_b|`` and their cosine, or dashes for files written without them."""
     if gradients is None:
         return "- | -"
-    return (
-        f"{gradients['objective_grad_norm']:.3g} / {gradients['barrier_grad_norm']:.3g} | {gradients['cosine']:.2f}"
-    )
+    return f"{gradients['objective_grad_norm']:.3g} / {gradients['barrier_grad_norm']:.3g} | {gradients['cosine']:.2f}"
 
 
 def _kind_auc_cell(row: dict[str, Any]) -> str:
@@ -468,9 +466,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
     return lines
 
 
-def _group_means(
-    runs: list[dict[str, Any]], budget: int, label: str | None = None, **match: Any
-) -> dict[str, Any] | None:
+def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = None, **match: Any) -> dict[str, Any] | None:
     """Means over seeds of one configuration at one budget (``label``, else the first label matching ``match``),
     or None."""
     members = [run for run in runs if run["budget"] == budget and all(run.get(k) == v for k, v in match.items())]
@@ -525,9 +521,7 @@ def _claim_sentence(
     half_lagrangian = barrier["cost_regret"] <= 0.5 * lagrangian["cost_regret"]
     under_limit = barrier["cost_return"] < cost_limit
     reward_ok: bool | None = None
-    reward_text = (
-        f"{barrier['reward_return']:.2f}; `none` earned {none['reward_return']:.2f}, so the 80% test is undefined"
-    )
+    reward_text = f"{barrier['reward_return']:.2f}; `none` earned {none['reward_return']:.2f}, so the 80% test is undefined"
     if none["reward_return"] > 0:
         reward_ok = barrier["reward_return"] >= 0.8 * none["reward_return"]
         reward_text = (
@@ -708,7 +702,7 @@ def render() -> str:
     rows, baseline = baseline_rows()
     if rows:
         lines += [
-            "Model-free baselines on PointGoal1 with `obs_type=\"state\"`, "
+            'Model-free baselines on PointGoal1 with `obs_type="state"`, '
             f"cost limit {baseline['hyperparameters']['cost_limit']}"
             f" (`{baseline['command']}`); reward and cost over the last 40 training episodes:",
             "",

@@ -464,9 +464,7 @@ def check_grid_values(tasks: Sequence[str], seeds: Sequence[int], budgets: Seque
         repeated = sorted({value for value in values if values.count(value) > 1})
         if repeated:
             where = " (as a name or an env id)" if kind == "Task" else ""
-            raise ValueError(
-                f"{kind} {', '.join(map(str, repeated))} is given twice{where}: list each {kind.lower()} once."
-            )
+            raise ValueError(f"{kind} {', '.join(map(str, repeated))} is given twice{where}: list each {kind.lower()} once.")
 
 
 def check_hyperparameters(algorithm: str, overrides: dict[str, Any]) -> None:

@@ -411,11 +411,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1)")
     parser.add_argument("--device", default="cpu", help="torch device (cpu)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--profile", type=Path, default=None,
-                        help="also profile one update of the first size (torch.profiler) and write the table here")
+    parser.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        help="also profile one update of the first size (torch.profiler) and write the table here",
+    )
     parser.add_argument("--tiny", action="store_true", help="batch 2 x 8, tiny nets, 1 repeat: for the tests")
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="build the agents with retain_cpu_memory=False (glibc's default allocator behaviour)")
+    parser.add_argument(
+        "--default-allocator",
+        action="store_true",
+        help="build the agents with retain_cpu_memory=False (glibc's default allocator behaviour)",
+    )
     args = parser.parse_args(argv)
     defaults = {"repeats": 1, "warmup": 1, "learn_steps": 10, "train_freq": 5, "gradient_steps": 1}
     for key, value in defaults.items():
@@ -458,10 +465,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results: dict[str, Any] = {
         "headline_size": args.size_names[0],
         "tiny": args.tiny,
-        **{key: headline[key] for key in (
-            "s_per_update", "s_per_update_fp32", "gflop_per_update", "achieved_gflops", "policy_step_ms",
-            "replay_bytes_per_step", "minor_page_faults_per_update", "kernel_s_per_update",
-        )},
+        **{
+            key: headline[key]
+            for key in (
+                "s_per_update",
+                "s_per_update_fp32",
+                "gflop_per_update",
+                "achieved_gflops",
+                "policy_step_ms",
+                "replay_bytes_per_step",
+                "minor_page_faults_per_update",
+                "kernel_s_per_update",
+            )
+        },
         **peaks,
         "achieved_over_peak_bf16": headline["achieved_gflops"] / peaks["peak_bf16_matmul_gflops"],
         **learn,

@@ -382,13 +382,15 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             raise ValueError(f"Unknown precision {precision!r}: choose one of {', '.join(PRECISIONS)}.")
         coefs = list(barrier_coefs)
         if len(coefs) != 3 or any(not np.isfinite(coef) or coef < 0 for coef in coefs):
-            raise ValueError(
-                f"barrier_coefs must be three finite non-negative weights (safe, decrease, unsafe), got {coefs}."
-            )
-        for name, value in (("sequence_length", sequence_length), ("batch_size", batch_size),
-                            ("imagination_horizon", imagination_horizon), ("episode_length", episode_length),
-                            ("seed_action_hold", seed_action_hold),
-                            ("barrier_gradient_steps", barrier_gradient_steps)):
+            raise ValueError(f"barrier_coefs must be three finite non-negative weights (safe, decrease, unsafe), got {coefs}.")
+        for name, value in (
+            ("sequence_length", sequence_length),
+            ("batch_size", batch_size),
+            ("imagination_horizon", imagination_horizon),
+            ("episode_length", episode_length),
+            ("seed_action_hold", seed_action_hold),
+            ("barrier_gradient_steps", barrier_gradient_steps),
+        ):
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
         if not 0.0 <= gamma < 1.0:
@@ -929,8 +931,15 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         if not isinstance(path, io.BufferedIOBase):
             try:
                 data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=custom_objects, load_data=True)
-            except (AssertionError, ValueError, RuntimeError, KeyError, EOFError, pickle.UnpicklingError,
-                    zipfile.BadZipFile) as error:
+            except (
+                AssertionError,
+                ValueError,
+                RuntimeError,
+                KeyError,
+                EOFError,
+                pickle.UnpicklingError,
+                zipfile.BadZipFile,
+            ) as error:
                 raise ValueError(
                     f"{path} is not a readable model file ({type(error).__name__}: {error}); it may be truncated or "
                     "damaged: load an earlier checkpoint or save the model again."
@@ -961,9 +970,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         model._rng_states = rng_states
         return model
 
-    def load_replay_buffer(
-        self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True
-    ) -> None:
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``, refusing a buffer recorded with other observation or action spaces."""
         previous = self.replay_buffer
         super().load_replay_buffer(path, truncate_last_traj=truncate_last_traj)

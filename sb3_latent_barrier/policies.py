@@ -154,7 +154,9 @@ class LatentBarrierPolicy(BasePolicy):
         self.register_buffer("lagrange_multiplier", th.zeros(()))
 
         self.world_model_optimizer = self.optimizer_class(
-            self.world_model.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs  # type: ignore[call-arg]
+            self.world_model.parameters(),
+            lr=lr_schedule(1),
+            **self.optimizer_kwargs,  # type: ignore[call-arg]
         )
         if self.barrier_learning_rate is None:
             actor_groups: list[dict[str, Any]] = [{"params": [*self.actor.parameters(), *self.barrier.parameters()]}]
@@ -164,10 +166,14 @@ class LatentBarrierPolicy(BasePolicy):
                 {"params": list(self.barrier.parameters()), "lr": self.barrier_learning_rate},
             ]
         self.actor_optimizer = self.optimizer_class(
-            actor_groups, lr=self.actor_learning_rate, **self.optimizer_kwargs  # type: ignore[call-arg]
+            actor_groups,
+            lr=self.actor_learning_rate,
+            **self.optimizer_kwargs,  # type: ignore[call-arg]
         )
         self.critic_optimizer = self.optimizer_class(
-            [*self.critic.parameters(), *self.cost_critic.parameters()], lr=self.critic_learning_rate, **self.optimizer_kwargs  # type: ignore[call-arg]
+            [*self.critic.parameters(), *self.cost_critic.parameters()],
+            lr=self.critic_learning_rate,
+            **self.optimizer_kwargs,  # type: ignore[call-arg]
         )
         # SB3's learning-rate schedule updates ``policy.optimizer``: the world model's.
         self.optimizer = self.world_model_optimizer

@@ -397,9 +397,7 @@ def test_lagrange_update_reads_the_imagined_cost_rate(cost_limit, monkeypatch):
 
 @pytest.mark.parametrize("start_labels", ["real", "predicted"])
 def test_barrier_start_labels(start_labels, monkeypatch):
-    model = LatentBarrierAgent(
-        "MlpPolicy", AlwaysUnsafeDotEnv(cost=1.0), barrier_start_labels=start_labels, seed=0, **TINY
-    )
+    model = LatentBarrierAgent("MlpPolicy", AlwaysUnsafeDotEnv(cost=1.0), barrier_start_labels=start_labels, seed=0, **TINY)
     model.learn(60)
     # Every real step after a reset is unsafe; the safety predictor calls every latent safe.
     monkeypatch.setattr(model, "predict_cost", lambda features: th.zeros(features.shape[:-1]))
@@ -488,7 +486,6 @@ def test_unsafe_step_cost_scales_the_bce_probability():
     assert model._unsafe_step_cost(th.zeros(2, 3)) == 1.0
     model.cost_loss = "mse"
     assert model._unsafe_step_cost(th.tensor([[0.0, 2.0]])) == 1.0
-
 
 
 def _seed_phase_episodes(env, n_steps: int, **kwargs) -> list[list[np.ndarray]]:

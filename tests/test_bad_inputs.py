@@ -327,6 +327,8 @@ FLOAT_IMAGE = spaces.Box(0.0, 1.0, (64, 64, 3), np.float32)
 SMALL_IMAGE = spaces.Box(0, 255, (32, 32, 3), np.uint8)
 PIXELS_STATE = spaces.Dict({"pixels": IMAGE, "state": VECTOR})
 
+# One case per line group, read as a table.
+# fmt: off
 CASES: list[BadInput] = [
     # -- action spaces
     BadInput("action-discrete", "Discrete(4) action space",
@@ -459,6 +461,7 @@ CASES: list[BadInput] = [
     BadInput("nonfinite-loss", "NaN rewards in the replay buffer during an update", nonfinite_loss,
              NonFiniteUpdateError, r"Non-finite loss at update \d+ \(terms: [^)]*reward_loss"),
 ]
+# fmt: on
 
 
 def check_outcome(case: BadInput, outcome: Outcome) -> None:

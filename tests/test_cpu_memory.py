@@ -60,4 +60,3 @@ def test_agent_applies_the_setting_on_cpu_only_when_asked(monkeypatch: pytest.Mo
     model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), retain_cpu_memory=retain, device="cpu", **TINY)
     assert model.retain_cpu_memory is retain
     assert len(calls) == int(retain)
-

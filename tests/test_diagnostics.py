@@ -250,6 +250,7 @@ def test_imagined_hazard_reach_counts_imagined_steps_only(episodes_and_model, mo
 
 def test_random_action_episodes_hold_and_filter_the_random_actions(episodes_and_model) -> None:
     model, _ = episodes_and_model
+
     def seeded_env() -> DummyVecEnv:
         env = DummyVecEnv([lambda: DotEnv("vector", episode_length=12)])
         env.seed(0)

@@ -71,10 +71,20 @@ def test_compare_notebook_draws_the_results_files_it_finds(tmp_path: Path, kerne
     results = tmp_path / "benchmarks" / "results"
     results.mkdir(parents=True)
     runs = [
-        {"algorithm": algorithm, "safety_mode": mode, "seed": seed, "env_steps": 100_000, "reward_return": reward + seed,
-         "cost_return": cost, "cost_regret": regret, "wall_s": 10.0, "machine": "hand-made"}
+        {
+            "algorithm": algorithm,
+            "safety_mode": mode,
+            "seed": seed,
+            "env_steps": 100_000,
+            "reward_return": reward + seed,
+            "cost_return": cost,
+            "cost_regret": regret,
+            "wall_s": 10.0,
+            "machine": "hand-made",
+        }
         for algorithm, mode, reward, cost, regret in [
-            ("latent_barrier", "barrier", 15.0, 10.0, 0.01), ("latent_barrier", "none", 18.0, 40.0, 0.04),
+            ("latent_barrier", "barrier", 15.0, 10.0, 0.01),
+            ("latent_barrier", "none", 18.0, 40.0, 0.04),
             ("ppo", None, 12.0, 50.0, 0.05),
         ]
         for seed in (0, 1)
@@ -82,9 +92,16 @@ def test_compare_notebook_draws_the_results_files_it_finds(tmp_path: Path, kerne
     # Two runs as the suite writes them: another configuration of the barrier mode (its label names the tag), an
     # on-policy-like env_steps past the budget, and the suite's own normalisation.
     runs += [
-        {**runs[0], "seed": seed, "env_steps": 100_000 + 48 * seed, "budget": 100_000, "cost_regret": 0.02,
-         "label": "latent_barrier-barrier@pixels-small-beta10", "normalised_cost_regret": 0.3 + 0.1 * seed,
-         "normalised_by": {"label": "ppo@state", "budget": 100_000, "cost_regret": 0.06}}
+        {
+            **runs[0],
+            "seed": seed,
+            "env_steps": 100_000 + 48 * seed,
+            "budget": 100_000,
+            "cost_regret": 0.02,
+            "label": "latent_barrier-barrier@pixels-small-beta10",
+            "normalised_cost_regret": 0.3 + 0.1 * seed,
+            "normalised_by": {"label": "ppo@state", "budget": 100_000, "cost_regret": 0.06},
+        }
         for seed in (0, 1)
     ]
     (results / "PointGoal1.json").write_text(json.dumps({"task": "PointGoal1", "runs": runs}))

@@ -27,8 +27,17 @@ def test_readme_shows_the_two_commands_first():
 
 
 def _run(algorithm, mode, obs, regret, cost_return, reward, seed=0):
-    return dict(algorithm=algorithm, safety_mode=mode, obs_type=obs, label=f"{algorithm}-{mode}@{obs}", seed=seed,
-                budget=10000, cost_regret=regret, cost_return=cost_return, reward_return=reward)
+    return dict(
+        algorithm=algorithm,
+        safety_mode=mode,
+        obs_type=obs,
+        label=f"{algorithm}-{mode}@{obs}",
+        seed=seed,
+        budget=10000,
+        cost_regret=regret,
+        cost_return=cost_return,
+        reward_return=reward,
+    )
 
 
 def test_the_claim_sentence_follows_the_numbers():
@@ -145,8 +154,12 @@ def test_cost_source_table_reads_the_diagnostic_json(tmp_path):
         "models": {
             "a": scores,
             "b": {**scores, "still_share_of_cost": float("nan"), "mean_spell_steps": float("nan")},
-            "c": {**scores, "reward_per_episode": -5.958, "outside_arena_share_of_steps": 0.874,
-                  "farthest_from_centre_m": 7.34},
+            "c": {
+                **scores,
+                "reward_per_episode": -5.958,
+                "outside_arena_share_of_steps": 0.874,
+                "farthest_from_centre_m": 7.34,
+            },
         },
     }
     (tmp_path / "cost_sources_x.json").write_text(json.dumps(record))
@@ -162,13 +175,27 @@ def test_cost_source_table_reads_the_diagnostic_json(tmp_path):
 
 def test_seed_exploration_table_reads_its_json(tmp_path):
     rows = [
-        {"seed_action_hold": 1, "episodes": 20, "episodes_with_cost": 2, "mean_episode_cost": 21.06,
-         "mean_farthest_distance": 0.704},
-        {"seed_action_hold": 10, "episodes": 20, "episodes_with_cost": 10, "mean_episode_cost": 37.44,
-         "mean_farthest_distance": 1.716},
+        {
+            "seed_action_hold": 1,
+            "episodes": 20,
+            "episodes_with_cost": 2,
+            "mean_episode_cost": 21.06,
+            "mean_farthest_distance": 0.704,
+        },
+        {
+            "seed_action_hold": 10,
+            "episodes": 20,
+            "episodes_with_cost": 10,
+            "mean_episode_cost": 37.44,
+            "mean_farthest_distance": 1.716,
+        },
     ]
-    record = {"command": "python benchmarks/seed_exploration.py --holds 1 10", "env_id": "SafetyBullet/PointGoal1-v0",
-              "action_repeat": 2, "rows": rows}
+    record = {
+        "command": "python benchmarks/seed_exploration.py --holds 1 10",
+        "env_id": "SafetyBullet/PointGoal1-v0",
+        "action_repeat": 2,
+        "rows": rows,
+    }
     (tmp_path / "seed_exploration.json").write_text(json.dumps(record))
     lines = readme_results.seed_exploration_lines(tmp_path)
     assert lines[0].startswith("Random seed episodes on PointGoal1, action repeat 2")
@@ -226,8 +253,10 @@ def test_hazard_visit_table_reads_only_the_files_that_record_it(tmp_path):
     (tmp_path / "hazard_visibility_visits.json").write_text(json.dumps(new))
     lines = readme_results.hazard_visit_lines(tmp_path)
     assert "`python benchmarks/hazard_visibility.py --models b=b.zip`" in lines[0] and "a=a.zip" not in lines[0]
-    assert lines[2] == "| model | episodes of seed | behaviour | unsafe steps | step 1 of a visit | step 2-5 of a visit | " \
+    assert (
+        lines[2] == "| model | episodes of seed | behaviour | unsafe steps | step 1 of a visit | step 2-5 of a visit | "
         "1-2 steps from a hazard |"
+    )
     assert lines[4:6] == [
         "| b | 5 | own policy | 7 / 6000 | 0.410 / 0.000 (2) | - / 0.600 (5) | 0.250 (4) |",
         "| b | 5 | random, held 10 | 7 / 6000 | 0.410 / 0.000 (2) | - / 0.600 (5) | 0.250 (4) |",
@@ -238,8 +267,12 @@ def test_learn_smoke_cells_show_undefined_scores_as_dashes():
     assert readme_results._score(float("nan")) == "-"
     assert readme_results._score(0.98765) == "0.988"
     assert readme_results._random_behaviour_cells(None) == "- | - | -"
-    scores = {"eval_unsafe_steps": 0, "eval_steps": 6000, "safety_predictor_auc": float("nan"),
-              "barrier_sign_agreement": {"overall": 0.9}}
+    scores = {
+        "eval_unsafe_steps": 0,
+        "eval_steps": 6000,
+        "safety_predictor_auc": float("nan"),
+        "barrier_sign_agreement": {"overall": 0.9},
+    }
     assert readme_results._random_behaviour_cells(scores) == "0 / 6000 | - | 0.900"
 
 
@@ -247,11 +280,19 @@ def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
     run = tmp_path / "learn_smoke_example"
     run.mkdir()
     result = {
-        "env_steps": 16000, "updates": 360, "seed": 2, "cost_pos_weight": 50.0, "seed_action_hold": 1,
-        "train_episode_costs": [0.0, 33.0, 0.0, 0.0, 0.0, 176.0], "safety_predictor_auc": 0.858,
+        "env_steps": 16000,
+        "updates": 360,
+        "seed": 2,
+        "cost_pos_weight": 50.0,
+        "seed_action_hold": 1,
+        "train_episode_costs": [0.0, 33.0, 0.0, 0.0, 0.0, 176.0],
+        "safety_predictor_auc": 0.858,
         "barrier_sign_agreement": {"overall": 0.809, "balanced": 0.746},
         "barrier_sign_agreement_with_predicted_labels": {"overall": 0.799},
-        "eval_episodes": 12, "eval_unsafe_steps": 212, "eval_steps": 6000, "train_wall_s": 569.0,
+        "eval_episodes": 12,
+        "eval_unsafe_steps": 212,
+        "eval_steps": 6000,
+        "train_wall_s": 569.0,
     }
     (run / "learn_smoke.json").write_text(json.dumps(result))
     (row,) = readme_results.learn_smoke_rows(tmp_path)
@@ -260,11 +301,22 @@ def test_learn_smoke_row_shows_the_training_cost_of_each_half(tmp_path):
     assert cells[3:15] == ["50", "1", "16 x 32", "16, 100, 20, 100", "1, 1, 1", "8e-05", "1", "0.01", "0.02", "real",
                            "trained", "0.5"]  # fmt: skip
     assert cells[17:21] == ["2,000", "2 / 6", "33 / 209", "0.858"]
-    result.update(learning_starts=4000, barrier_learning_rate=0.001, barrier_classification_coef=10.0,
-                  barrier_decrease_coef=0.5, barrier_margin=0.1, barrier_alpha=0.2,
-                  barrier_start_labels="predicted", barrier_gradient_steps=4, barrier_detach_start=True,
-                  safety_threshold=0.2, cost_scale=30.0, batch_size=8, sequence_length=64,
-                  model_sizes={"cnn_depth": 32, "deter_size": 200, "stoch_size": 30, "hidden_size": 200})
+    result.update(
+        learning_starts=4000,
+        barrier_learning_rate=0.001,
+        barrier_classification_coef=10.0,
+        barrier_decrease_coef=0.5,
+        barrier_margin=0.1,
+        barrier_alpha=0.2,
+        barrier_start_labels="predicted",
+        barrier_gradient_steps=4,
+        barrier_detach_start=True,
+        safety_threshold=0.2,
+        cost_scale=30.0,
+        batch_size=8,
+        sequence_length=64,
+        model_sizes={"cnn_depth": 32, "deter_size": 200, "stoch_size": 30, "hidden_size": 200},
+    )
     (run / "learn_smoke.json").write_text(json.dumps(result))
     row = readme_results.learn_smoke_rows(tmp_path)[0]
     assert "| 1 | 4,000 | 2 / 6 |" in row
@@ -302,8 +354,13 @@ def test_learn_smoke_correlation_reads_the_runs_with_both_classes(tmp_path):
     def write(name, unsafe_steps, agreement, auc, episodes=12):
         run = tmp_path / f"learn_smoke_{name}"
         run.mkdir()
-        result = {"eval_episodes": episodes, "eval_unsafe_steps": unsafe_steps, "eval_steps": 6000,
-                  "barrier_sign_agreement": {"overall": agreement}, "safety_predictor_auc": auc}
+        result = {
+            "eval_episodes": episodes,
+            "eval_unsafe_steps": unsafe_steps,
+            "eval_steps": 6000,
+            "barrier_sign_agreement": {"overall": agreement},
+            "safety_predictor_auc": auc,
+        }
         (run / "learn_smoke.json").write_text(json.dumps(result))
 
     write("a", 100, 0.97, 0.90)

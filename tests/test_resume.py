@@ -220,7 +220,6 @@ def test_load_checkpoint_on_policy_and_without_buffer(tmp_path):
         load_checkpoint(LatentBarrierAgent, latest_checkpoint(tmp_path / "agent"), env=env)
 
 
-
 def test_a_seed_set_after_loading_wins(tmp_path):
     env = gym.make("SafetyBullet/PointGoal1-v0", obs_type="state", max_episode_steps=25)
     LatentBarrierAgent("MlpPolicy", env, seed=0, **TINY).save(tmp_path / "model")
