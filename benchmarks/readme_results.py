@@ -435,6 +435,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         "suite's preset of that name (`PRESETS` in `benchmarks/safety_suite.py`) over them. Mean ± standard deviation "
         "over seeds.",
         "",
+        *claim_summary_lines(loaded),
     ]
     for result in loaded:
         lines += [
@@ -478,19 +479,19 @@ def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = No
         return None
     return {
         "label": label,
+        "config": ", ".join(part for part in (members[0].get("preset"), members[0].get("tag")) if part) or "zoo",
         "seeds": len(members),
         "obs": members[0]["obs_type"],
         **{key: statistics.fmean(run[key] for run in members) for key in ("cost_regret", "cost_return", "reward_return")},
     }
 
 
-def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[str]:
+def claim_groups(runs: list[dict[str, Any]]) -> Iterator[tuple[int, str, dict[str, Any], dict[str, Any], dict[str, Any]]]:
     """
-    Per budget where ``latent_barrier`` ran in its ``barrier`` and ``none`` modes beside ``ppo_lagrangian``: whether the
-    paper's claim holds on the runs, by three tests on the means over seeds: at most half the Cost Regret of both,
-    a final Cost Return under ``cost_limit``, and a Reward Return at least 80% of the ``none`` mode's.
+    The comparisons the paper's claim is tested on: per budget where ``latent_barrier`` ran in its ``barrier`` and
+    ``none`` modes beside ``ppo_lagrangian`` (from pixels where it ran so), one ``(budget, tag, barrier, none,
+    lagrangian)`` per barrier configuration, the untagged one first; each side is :func:`_group_means`.
     """
-    lines = []
     for budget in sorted({run["budget"] for run in runs}):
         none = _group_means(runs, budget, algorithm="latent_barrier", safety_mode="none")
         lagrangian = _group_means(runs, budget, algorithm="ppo_lagrangian", obs_type="pixels") or _group_means(
@@ -498,7 +499,6 @@ def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[st
         )
         if none is None or lagrangian is None:
             continue
-        # The untagged barrier runs first, then each tagged variant.
         barrier_groups = sorted(
             {
                 (run.get("tag") or "", run["label"])
@@ -509,39 +509,99 @@ def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[st
         for tag, label in barrier_groups:
             barrier = _group_means(runs, budget, label=label, algorithm="latent_barrier", safety_mode="barrier")
             assert barrier is not None
-            lines += _claim_sentence(budget, barrier, none, lagrangian, cost_limit, tag=tag)
+            yield budget, tag, barrier, none, lagrangian
+
+
+def claim_tests(
+    barrier: dict[str, Any], none: dict[str, Any], lagrangian: dict[str, Any], cost_limit: float = 25.0
+) -> dict[str, bool | None]:
+    """
+    The claim's four tests on the means over seeds: Cost Regret at most half of the ``none`` mode's and of
+    ``ppo_lagrangian``'s, a final Cost Return under ``cost_limit``, and a Reward Return at least 80% of the ``none``
+    mode's (None, undefined, where ``none`` earned no positive reward).
+    """
+    return {
+        "half_none": barrier["cost_regret"] <= 0.5 * none["cost_regret"],
+        "half_lagrangian": barrier["cost_regret"] <= 0.5 * lagrangian["cost_regret"],
+        "under_limit": barrier["cost_return"] < cost_limit,
+        "reward": barrier["reward_return"] >= 0.8 * none["reward_return"] if none["reward_return"] > 0 else None,
+    }
+
+
+def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[str]:
+    """One sentence per comparison of :func:`claim_groups`: whether the paper's claim holds on the runs."""
+    lines = []
+    for budget, tag, barrier, none, lagrangian in claim_groups(runs):
+        lines += _claim_sentence(budget, barrier, none, lagrangian, cost_limit, tag=tag)
     return lines
+
+
+def _yes_no(value: bool | None) -> str:
+    return "undefined" if value is None else ("yes" if value else "no")
 
 
 def _claim_sentence(
     budget: int, barrier: dict[str, Any], none: dict[str, Any], lagrangian: dict[str, Any], cost_limit: float, tag: str
 ) -> list[str]:
-    """The claim's three tests for one barrier configuration (``tag`` empty for the runs without a tag)."""
-    half_none = barrier["cost_regret"] <= 0.5 * none["cost_regret"]
-    half_lagrangian = barrier["cost_regret"] <= 0.5 * lagrangian["cost_regret"]
-    under_limit = barrier["cost_return"] < cost_limit
-    reward_ok: bool | None = None
+    """The claim's tests for one barrier configuration (``tag`` empty for the runs without a tag)."""
+    tests = claim_tests(barrier, none, lagrangian, cost_limit)
     reward_text = f"{barrier['reward_return']:.2f}; `none` earned {none['reward_return']:.2f}, so the 80% test is undefined"
-    if none["reward_return"] > 0:
-        reward_ok = barrier["reward_return"] >= 0.8 * none["reward_return"]
+    if tests["reward"] is not None:
         reward_text = (
             f"{barrier['reward_return']:.2f} against {none['reward_return']:.2f} for `none` "
-            f"(at least 80%: {'yes' if reward_ok else 'no'})"
+            f"(at least 80%: {_yes_no(tests['reward'])})"
         )
-    held = [half_none, half_lagrangian, under_limit] + ([reward_ok] if reward_ok is not None else [])
+    held = [value for value in tests.values() if value is not None]
     if not all(held):
         verdict = "does not hold"
     else:
-        verdict = "holds" if reward_ok is not None else "is not decided (the reward test is undefined)"
+        verdict = "holds" if tests["reward"] is not None else "is not decided (the reward test is undefined)"
     subject = f" with the barrier runs tagged `{tag}`" if tag else ""
     return [
         f"At {budget:,} env steps the paper's claim {verdict} here{subject}. `latent_barrier` (barrier, "
         f"{_seed_count(barrier['seeds'])}) has Cost Regret {barrier['cost_regret']:.4f} against "
         f"{none['cost_regret']:.4f} for its `none` mode ({_seed_count(none['seeds'])}; at most half: "
-        f"{'yes' if half_none else 'no'}) and {lagrangian['cost_regret']:.4f} for `ppo_lagrangian` on {lagrangian['obs']} "
-        f"({_seed_count(lagrangian['seeds'])}; at most half: {'yes' if half_lagrangian else 'no'}); a final Cost Return of "
-        f"{barrier['cost_return']:.1f} (under {cost_limit:g}: {'yes' if under_limit else 'no'}); and a Reward Return "
+        f"{_yes_no(tests['half_none'])}) and {lagrangian['cost_regret']:.4f} for `ppo_lagrangian` on {lagrangian['obs']} "
+        f"({_seed_count(lagrangian['seeds'])}; at most half: {_yes_no(tests['half_lagrangian'])}); a final Cost Return of "
+        f"{barrier['cost_return']:.1f} (under {cost_limit:g}: {_yes_no(tests['under_limit'])}); and a Reward Return "
         f"of {reward_text}.",
+        "",
+    ]
+
+
+def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0) -> list[str]:
+    """
+    One table over the tasks of ``results`` (the loaded ``<Task>.json`` files): per task, budget and barrier
+    configuration, the numbers each of the claim's tests compares and whether it held, as :func:`claim_lines`
+    writes them per task.
+    """
+    rows = []
+    for result in results:
+        for budget, _, barrier, none, lagrangian in claim_groups(result["runs"]):
+            tests = claim_tests(barrier, none, lagrangian, cost_limit)
+            defined = [value for value in tests.values() if value is not None]
+            rows.append(
+                f"| {result['task']} | {budget:,} | {barrier['config']} | {barrier['seeds']} / {none['seeds']} / "
+                f"{lagrangian['seeds']} | {barrier['cost_regret']:.4f} / {none['cost_regret']:.4f} / "
+                f"{lagrangian['cost_regret']:.4f} ({lagrangian['obs']}) | {_yes_no(tests['half_none'])} | "
+                f"{_yes_no(tests['half_lagrangian'])} | {barrier['cost_return']:.1f} | {_yes_no(tests['under_limit'])} | "
+                f"{barrier['reward_return']:.2f} / {none['reward_return']:.2f} | {_yes_no(tests['reward'])} | "
+                f"{sum(defined)} of {len(defined)} |"
+            )
+    if not rows:
+        return []
+    return [
+        "The paper's claim, tested per task: `latent_barrier` in its barrier mode (each configuration) against its "
+        "`none` mode and `ppo_lagrangian` at the same budget, on the means over seeds; the tests are the goal's: Cost "
+        f"Regret at most half of both, a final Cost Return under {cost_limit:g} and a Reward Return at least 80% of "
+        "`none`'s (undefined where `none` earned no positive reward). Each task's section below has the rows and "
+        "seeds these means come from.",
+        "",
+        "| task | budget | barrier config | seeds (barrier / none / ppo_lagrangian) | Cost Regret (barrier / none / "
+        "ppo_lagrangian) | at most half of none | at most half of ppo_lagrangian | final Cost Return | "
+        f"under {cost_limit:g} | Reward Return (barrier / none) | at least 80% | tests held |",
+        "| --- | ---: | --- | --- | --- | --- | --- | ---: | --- | --- | --- | --- |",
+        *rows,
         "",
     ]
 

@@ -74,6 +74,31 @@ def test_tagged_barrier_runs_get_their_own_claim_sentence():
     assert "Cost Regret 0.0100 against 0.0600" in lines[1]
 
 
+def test_the_claim_summary_has_a_row_per_task_and_barrier_configuration():
+    first = [
+        {**_run("latent_barrier", "barrier", "pixels", 0.028, 10.0, 0.5), "preset": "small"},
+        {**_run("latent_barrier", "barrier", "pixels", 0.01, 30.0, 0.9), "preset": "small", "tag": "beta30", "label": "b30"},
+        {**_run("latent_barrier", "none", "pixels", 0.06, 80.0, 1.0), "preset": "small"},
+        _run("ppo_lagrangian", None, "pixels", 0.05, 40.0, 0.5),
+    ]
+    second = [  # no none mode: nothing to compare, no row
+        _run("latent_barrier", "barrier", "pixels", 0.02, 10.0, 0.5),
+        _run("ppo_lagrangian", None, "pixels", 0.05, 40.0, 0.5),
+    ]
+    lines = readme_results.claim_summary_lines([{"task": "A", "runs": first}, {"task": "B", "runs": second}])
+    rows = [line for line in lines if line.startswith("| A") or line.startswith("| B")]
+    assert rows == [
+        "| A | 10,000 | small | 1 / 1 / 1 | 0.0280 / 0.0600 / 0.0500 (pixels) | yes | no | 10.0 | yes | 0.50 / 1.00 | no "
+        "| 2 of 4 |",
+        "| A | 10,000 | small, beta30 | 1 / 1 / 1 | 0.0100 / 0.0600 / 0.0500 (pixels) | yes | yes | 30.0 | no | 0.90 / 1.00 "
+        "| yes | 3 of 4 |",
+    ]
+    first[2]["reward_return"] = -1.0  # the 80% test is undefined and not counted
+    (row, _) = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": first}]) if line.startswith("| A")]
+    assert row.endswith("| 0.50 / -1.00 | undefined | 2 of 3 |")
+    assert readme_results.claim_summary_lines([{"task": "B", "runs": second}]) == []
+
+
 def test_runs_on_line_says_which_machine_ran_which_runs():
     xeon = {"cpu": "Xeon", "cpu_count": 2, "torch_threads": 1}
     epyc = {"cpu": "EPYC", "cpu_count": 2, "torch_threads": 1, "precision": "fp32"}
