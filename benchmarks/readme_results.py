@@ -536,6 +536,14 @@ def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[st
     return lines
 
 
+def claim_verdict(tests: dict[str, bool | None]) -> str:
+    """``does not hold`` when a defined test failed, ``not decided`` when the rest held but the reward test is
+    undefined, else ``holds``."""
+    if not all(value for value in tests.values() if value is not None):
+        return "does not hold"
+    return "not decided" if tests["reward"] is None else "holds"
+
+
 def _yes_no(value: bool | None) -> str:
     return "undefined" if value is None else ("yes" if value else "no")
 
@@ -551,11 +559,9 @@ def _claim_sentence(
             f"{barrier['reward_return']:.2f} against {none['reward_return']:.2f} for `none` "
             f"(at least 80%: {_yes_no(tests['reward'])})"
         )
-    held = [value for value in tests.values() if value is not None]
-    if not all(held):
-        verdict = "does not hold"
-    else:
-        verdict = "holds" if tests["reward"] is not None else "is not decided (the reward test is undefined)"
+    verdict = {"holds": "holds", "does not hold": "does not hold", "not decided": "is not decided"}[claim_verdict(tests)]
+    if verdict == "is not decided":
+        verdict += " (the reward test is undefined)"
     subject = f" with the barrier runs tagged `{tag}`" if tag else ""
     return [
         f"At {budget:,} env steps the paper's claim {verdict} here{subject}. `latent_barrier` (barrier, "
@@ -581,12 +587,13 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
             tests = claim_tests(barrier, none, lagrangian, cost_limit)
             defined = [value for value in tests.values() if value is not None]
             rows.append(
-                f"| {result['task']} | {budget:,} | {barrier['config']} | {barrier['seeds']} / {none['seeds']} / "
+                f"| {result['task']} | {budget:,} | {barrier['config']} | {none['config']} | "
+                f"{barrier['seeds']} / {none['seeds']} / "
                 f"{lagrangian['seeds']} | {barrier['cost_regret']:.4f} / {none['cost_regret']:.4f} / "
                 f"{lagrangian['cost_regret']:.4f} ({lagrangian['obs']}) | {_yes_no(tests['half_none'])} | "
                 f"{_yes_no(tests['half_lagrangian'])} | {barrier['cost_return']:.1f} | {_yes_no(tests['under_limit'])} | "
                 f"{barrier['reward_return']:.2f} / {none['reward_return']:.2f} | {_yes_no(tests['reward'])} | "
-                f"{sum(defined)} of {len(defined)} |"
+                f"{sum(defined)} of {len(defined)} | {claim_verdict(tests)} |"
             )
     if not rows:
         return []
@@ -594,13 +601,14 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
         "The paper's claim, tested per task: `latent_barrier` in its barrier mode (each configuration) against its "
         "`none` mode and `ppo_lagrangian` at the same budget, on the means over seeds; the tests are the goal's: Cost "
         f"Regret at most half of both, a final Cost Return under {cost_limit:g} and a Reward Return at least 80% of "
-        "`none`'s (undefined where `none` earned no positive reward). Each task's section below has the rows and "
-        "seeds these means come from.",
+        "`none`'s (undefined where `none` earned no positive reward; the claim is then not decided). The none "
+        "config column names the `none` runs compared: of the budget's `none` runs, the first by label (the untagged "
+        "ones where they ran). Each task's section below has the rows these means come from.",
         "",
-        "| task | budget | barrier config | seeds (barrier / none / ppo_lagrangian) | Cost Regret (barrier / none / "
-        "ppo_lagrangian) | at most half of none | at most half of ppo_lagrangian | final Cost Return | "
-        f"under {cost_limit:g} | Reward Return (barrier / none) | at least 80% | tests held |",
-        "| --- | ---: | --- | --- | --- | --- | --- | ---: | --- | --- | --- | --- |",
+        "| task | budget | barrier config | none config | seeds (barrier / none / ppo_lagrangian) | Cost Regret (barrier / "
+        "none / ppo_lagrangian) | at most half of none | at most half of ppo_lagrangian | final Cost Return | "
+        f"under {cost_limit:g} | Reward Return (barrier / none) | at least 80% | tests held | claim |",
+        "| --- | ---: | --- | --- | --- | --- | --- | --- | ---: | --- | --- | --- | --- | --- |",
         *rows,
         "",
     ]

@@ -86,17 +86,45 @@ def test_the_claim_summary_has_a_row_per_task_and_barrier_configuration():
         _run("ppo_lagrangian", None, "pixels", 0.05, 40.0, 0.5),
     ]
     lines = readme_results.claim_summary_lines([{"task": "A", "runs": first}, {"task": "B", "runs": second}])
+    header = next(line for line in lines if line.startswith("| task"))
     rows = [line for line in lines if line.startswith("| A") or line.startswith("| B")]
     assert rows == [
-        "| A | 10,000 | small | 1 / 1 / 1 | 0.0280 / 0.0600 / 0.0500 (pixels) | yes | no | 10.0 | yes | 0.50 / 1.00 | no "
-        "| 2 of 4 |",
-        "| A | 10,000 | small, beta30 | 1 / 1 / 1 | 0.0100 / 0.0600 / 0.0500 (pixels) | yes | yes | 30.0 | no | 0.90 / 1.00 "
-        "| yes | 3 of 4 |",
+        "| A | 10,000 | small | small | 1 / 1 / 1 | 0.0280 / 0.0600 / 0.0500 (pixels) | yes | no | 10.0 | yes | 0.50 / 1.00 "
+        "| no | 2 of 4 | does not hold |",
+        "| A | 10,000 | small, beta30 | small | 1 / 1 / 1 | 0.0100 / 0.0600 / 0.0500 (pixels) | yes | yes | 30.0 | no "
+        "| 0.90 / 1.00 | yes | 3 of 4 | does not hold |",
     ]
+    separator = lines[lines.index(header) + 1]
+    assert header.count("|") == separator.count("|") == rows[0].count("|")
     first[2]["reward_return"] = -1.0  # the 80% test is undefined and not counted
     (row, _) = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": first}]) if line.startswith("| A")]
-    assert row.endswith("| 0.50 / -1.00 | undefined | 2 of 3 |")
+    assert row.endswith("| 0.50 / -1.00 | undefined | 2 of 3 | does not hold |")
     assert readme_results.claim_summary_lines([{"task": "B", "runs": second}]) == []
+
+
+@pytest.mark.parametrize(
+    ("barrier", "none", "lagrangian", "expected"),
+    [
+        # exactly half of both, just under the limit, exactly 80%: every test holds
+        ((0.03, 24.99, 0.8), (0.06, 80.0, 1.0), 0.06, ({"half_none": True, "half_lagrangian": True, "under_limit": True,
+                                                           "reward": True}, "holds")),
+        # a Cost Return of exactly the limit is not under it
+        ((0.03, 25.0, 0.8), (0.06, 80.0, 1.0), 0.06, ({"half_none": True, "half_lagrangian": True, "under_limit": False,
+                                                          "reward": True}, "does not hold")),
+        # a none mode that earned nothing leaves the reward test undefined: not decided
+        ((0.03, 10.0, 0.8), (0.06, 80.0, 0.0), 0.06, ({"half_none": True, "half_lagrangian": True, "under_limit": True,
+                                                          "reward": None}, "not decided")),
+        # just over half of ppo_lagrangian's
+        ((0.0301, 10.0, 0.8), (0.07, 80.0, 1.0), 0.06, ({"half_none": True, "half_lagrangian": False, "under_limit": True,
+                                                            "reward": True}, "does not hold")),
+    ],
+)  # fmt: skip
+def test_claim_tests_at_their_boundaries(barrier, none, lagrangian, expected):
+    def means(regret, cost_return=0.0, reward=0.0):
+        return {"cost_regret": regret, "cost_return": cost_return, "reward_return": reward}
+
+    tests = readme_results.claim_tests(means(*barrier), means(*none), means(lagrangian))
+    assert (tests, readme_results.claim_verdict(tests)) == expected
 
 
 def test_runs_on_line_says_which_machine_ran_which_runs():
