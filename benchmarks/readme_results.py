@@ -479,7 +479,7 @@ def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = No
         return None
     return {
         "label": label,
-        "config": ", ".join(part for part in (members[0].get("preset"), members[0].get("tag")) if part) or "zoo",
+        "config": _config_cell(members[0]),
         "seeds": len(members),
         "obs": members[0]["obs_type"],
         **{key: statistics.fmean(run[key] for run in members) for key in ("cost_regret", "cost_return", "reward_return")},
@@ -559,9 +559,9 @@ def _claim_sentence(
             f"{barrier['reward_return']:.2f} against {none['reward_return']:.2f} for `none` "
             f"(at least 80%: {_yes_no(tests['reward'])})"
         )
-    verdict = {"holds": "holds", "does not hold": "does not hold", "not decided": "is not decided"}[claim_verdict(tests)]
-    if verdict == "is not decided":
-        verdict += " (the reward test is undefined)"
+    verdict = claim_verdict(tests)
+    if verdict == "not decided":
+        verdict = "is not decided (the reward test is undefined)"
     subject = f" with the barrier runs tagged `{tag}`" if tag else ""
     return [
         f"At {budget:,} env steps the paper's claim {verdict} here{subject}. `latent_barrier` (barrier, "
@@ -664,6 +664,11 @@ def runs_on_line(runs: list[dict[str, Any]]) -> str:
     return f"Runs on: {ordered[0][0]}, except these. " + ". ".join(parts) + "."
 
 
+def _config_cell(run: dict[str, Any]) -> str:
+    """The suite's preset and tag of a run (``small, beta10``), or ``zoo`` for the config's own hyperparameters."""
+    return ", ".join(part for part in (run.get("preset"), run.get("tag")) if part) or "zoo"
+
+
 def _safety_suite_rows(runs: list[dict[str, Any]]) -> list[str]:
     groups: dict[tuple[int, str], list[dict[str, Any]]] = {}
     for run in sorted(runs, key=lambda run: (run["budget"], run["label"], run["seed"])):
@@ -672,9 +677,8 @@ def _safety_suite_rows(runs: list[dict[str, Any]]) -> list[str]:
     for (budget, _), members in groups.items():
         first = members[0]
         normalised = [run["normalised_cost_regret"] for run in members]
-        config = ", ".join(part for part in (first["preset"], first["tag"]) if part) or "zoo"
         rows.append(
-            f"| {first['algorithm']} | {first['safety_mode'] or '-'} | {first['obs_type']} | {config} | "
+            f"| {first['algorithm']} | {first['safety_mode'] or '-'} | {first['obs_type']} | {_config_cell(first)} | "
             f"{budget:,} | {_steps_range([run['env_steps'] for run in members])} | {len(members)} | "
             f"{_mean_std([run['reward_return'] for run in members], 1)} | "
             f"{_mean_std([run['cost_return'] for run in members], 1)} | "
