@@ -486,18 +486,56 @@ def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = No
     }
 
 
-def claim_groups(runs: list[dict[str, Any]]) -> Iterator[tuple[int, str, dict[str, Any], dict[str, Any], dict[str, Any]]]:
+#: ``latent_barrier`` hyperparameters its ``none`` mode does not act on: the barrier's and the Lagrangian's (the barrier
+#: still learns there, on detached latents, for diagnostics), so a ``none`` run differing only in these is the ablation.
+NONE_MODE_UNREAD = frozenset({"safety_mode", "safety_threshold", "cost_limit", "lagrangian_learning_rate"})
+
+
+def _acted_on_by_none(hyperparameters: dict[str, Any]) -> dict[str, Any]:
+    """The hyperparameters the ``none`` mode acts on (:data:`NONE_MODE_UNREAD` and every ``barrier_*`` key dropped)."""
+    return {
+        key: value for key, value in hyperparameters.items() if key not in NONE_MODE_UNREAD and not key.startswith("barrier_")
+    }
+
+
+def none_label_for(runs: list[dict[str, Any]], budget: int, barrier_label: str) -> str | None:
     """
-    The comparisons the paper's claim is tested on: per budget where ``latent_barrier`` ran in its ``barrier`` and
-    ``none`` modes beside ``ppo_lagrangian`` (from pixels where it ran so), one ``(budget, tag, barrier, none,
-    lagrangian)`` per barrier configuration, the untagged one first; each side is :func:`_group_means`.
+    The ``none`` runs a barrier configuration is compared with: of the budget's ``latent_barrier`` ``none`` labels,
+    the first (the untagged one where it ran) whose hyperparameters agree with the barrier runs' on every key the
+    ``none`` mode acts on (a record without ``hyperparameters`` agrees with any); None where no label does.
+    """
+    barrier = next(run for run in runs if run["budget"] == budget and run["label"] == barrier_label)
+    wanted = _acted_on_by_none(barrier.get("hyperparameters") or {})
+    labels = sorted(
+        {
+            run["label"]
+            for run in runs
+            if run["budget"] == budget and run["algorithm"] == "latent_barrier" and run.get("safety_mode") == "none"
+        }
+    )
+    for label in labels:
+        first = next(run for run in runs if run["budget"] == budget and run["label"] == label)
+        settings = first.get("hyperparameters")
+        if not settings or not wanted or _acted_on_by_none(settings) == wanted:
+            return label
+    return None
+
+
+def claim_groups(
+    runs: list[dict[str, Any]],
+) -> Iterator[tuple[int, str, dict[str, Any], dict[str, Any] | None, dict[str, Any]]]:
+    """
+    The comparisons the paper's claim is tested on: per budget where ``latent_barrier`` ran in its ``barrier`` mode
+    beside ``ppo_lagrangian`` (from pixels where it ran so) and some ``none`` runs, one ``(budget, tag, barrier, none,
+    lagrangian)`` per barrier configuration, the untagged one first; each side is :func:`_group_means`, ``none`` the
+    runs of :func:`none_label_for` (None where no ``none`` runs share the barrier runs' settings).
     """
     for budget in sorted({run["budget"] for run in runs}):
-        none = _group_means(runs, budget, algorithm="latent_barrier", safety_mode="none")
+        any_none = _group_means(runs, budget, algorithm="latent_barrier", safety_mode="none")
         lagrangian = _group_means(runs, budget, algorithm="ppo_lagrangian", obs_type="pixels") or _group_means(
             runs, budget, algorithm="ppo_lagrangian"
         )
-        if none is None or lagrangian is None:
+        if any_none is None or lagrangian is None:
             continue
         barrier_groups = sorted(
             {
@@ -509,6 +547,8 @@ def claim_groups(runs: list[dict[str, Any]]) -> Iterator[tuple[int, str, dict[st
         for tag, label in barrier_groups:
             barrier = _group_means(runs, budget, label=label, algorithm="latent_barrier", safety_mode="barrier")
             assert barrier is not None
+            none_label = none_label_for(runs, budget, label)
+            none = None if none_label is None else _group_means(runs, budget, label=none_label)
             yield budget, tag, barrier, none, lagrangian
 
 
@@ -532,6 +572,14 @@ def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[st
     """One sentence per comparison of :func:`claim_groups`: whether the paper's claim holds on the runs."""
     lines = []
     for budget, tag, barrier, none, lagrangian in claim_groups(runs):
+        if none is None:
+            subject = f"The barrier runs tagged `{tag}`" if tag else "The untagged barrier runs"
+            lines += [
+                f"{subject} at {budget:,} env steps have no `none` runs with the same settings (their hyperparameters "
+                "differ in more than the barrier's and the Lagrangian's), so the claim is not tested on them.",
+                "",
+            ]
+            continue
         lines += _claim_sentence(budget, barrier, none, lagrangian, cost_limit, tag=tag)
     return lines
 
@@ -584,6 +632,8 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
     rows = []
     for result in results:
         for budget, _, barrier, none, lagrangian in claim_groups(result["runs"]):
+            if none is None:
+                continue
             tests = claim_tests(barrier, none, lagrangian, cost_limit)
             defined = [value for value in tests.values() if value is not None]
             rows.append(
@@ -603,7 +653,9 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
         f"Regret at most half of both, a final Cost Return under {cost_limit:g} and a Reward Return at least 80% of "
         "`none`'s (undefined where `none` earned no positive reward; the claim is then not decided). The none "
         "config column names the `none` runs compared: of the budget's `none` runs, the first by label (the untagged "
-        "ones where they ran). Each task's section below has the rows these means come from.",
+        "ones where they ran) whose hyperparameters match the barrier runs' in all but the barrier's and the "
+        "Lagrangian's; a configuration without such runs has no row. Each task's section below has the rows these "
+        "means come from.",
         "",
         "| task | budget | barrier config | none config | seeds (barrier / none / ppo_lagrangian) | Cost Regret (barrier / "
         "none / ppo_lagrangian) | at most half of none | at most half of ppo_lagrangian | final Cost Return | "

@@ -102,6 +102,35 @@ def test_the_claim_summary_has_a_row_per_task_and_barrier_configuration():
     assert readme_results.claim_summary_lines([{"task": "B", "runs": second}]) == []
 
 
+def test_barrier_runs_are_compared_with_the_none_runs_of_their_own_settings():
+    def latent(mode, regret, reward, label, **settings):
+        hyperparameters = {"batch_size": 16, "safety_mode": mode, "barrier_coefs": [1.0, 1.0, 1.0], **settings}
+        run = _run("latent_barrier", mode, "pixels", regret, 10.0, reward)
+        return {**run, "label": label, "tag": label.partition("-")[2], "hyperparameters": hyperparameters}
+
+    runs = [
+        latent("none", 0.06, 1.0, "none"),
+        latent("none", 0.08, -1.0, "none-hold10", seed_action_hold=10),
+        # barrier-only and Lagrangian-only settings do not split the ablation off
+        latent("barrier", 0.02, 0.9, "barrier-beta10", barrier_coefs=[10.0] * 3, safety_threshold=0.1, cost_limit=5.0),
+        latent("barrier", 0.03, 0.9, "barrier-beta10-hold10", barrier_coefs=[10.0] * 3, seed_action_hold=10),
+        latent("barrier", 0.01, 0.9, "barrier-bs32", batch_size=32),  # no none runs with batch 32
+        _run("ppo_lagrangian", None, "pixels", 0.05, 40.0, 0.5),
+    ]
+    assert readme_results.none_label_for(runs, 10000, "barrier-beta10") == "none"
+    assert readme_results.none_label_for(runs, 10000, "barrier-beta10-hold10") == "none-hold10"
+    assert readme_results.none_label_for(runs, 10000, "barrier-bs32") is None
+    beta10, hold10, bs32 = [line for line in readme_results.claim_lines(runs) if line]
+    assert "against 0.0600 for its `none` mode" in beta10
+    assert "against 0.0800 for its `none` mode" in hold10 and "`none` earned -1.00" in hold10
+    assert bs32.startswith("The barrier runs tagged `bs32` at 10,000 env steps have no `none` runs with the same settings")
+    rows = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": runs}]) if line.startswith("| A")]
+    assert len(rows) == 2 and not any("bs32" in row for row in rows)
+    for run in runs:  # records without hyperparameters: every none label matches, the first is taken
+        run.pop("hyperparameters", None)
+    assert readme_results.none_label_for(runs, 10000, "barrier-bs32") == "none"
+
+
 @pytest.mark.parametrize(
     ("barrier", "none", "lagrangian", "expected"),
     [
