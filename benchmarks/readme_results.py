@@ -677,18 +677,23 @@ def _steps_range(values: list[int]) -> str:
     return f"{low:,}" if low == high else f"{low:,} to {high:,}"
 
 
-def _machine_name(machine: dict[str, Any]) -> str:
-    """CPU, cores and torch threads, the precision where the run recorded it, and the GPU where one ran it."""
+def _machine_name(machine: dict[str, Any], precision: str | None = None) -> str:
+    """CPU, cores and torch threads, the precision where the run recorded it (else ``precision``, where known), and
+    the GPU where one ran it."""
     details = f"{machine['cpu_count']} cores, {machine['torch_threads']} torch threads"
-    if "precision" in machine:
-        details += f", {machine['precision']}"
+    precision = machine.get("precision", precision)
+    if precision is not None:
+        details += f", {precision}"
     name = f"{machine['cpu']} ({details})"
     return f"{name}, {machine['gpu']}" if machine.get("gpu") else name
 
 
 def _run_machines(run: dict[str, Any]) -> str:
     """The machines of a run's attempts in the order they ran it (``A, then B`` for a run resumed elsewhere)."""
-    names = [_machine_name(attempt["machine"]) for attempt in run.get("attempts") or [{"machine": run["machine"]}]]
+    # The model-free baselines have no precision option: they always ran fp32, recorded or not (older records).
+    known = None if run["algorithm"] == "latent_barrier" else "fp32"
+    attempts = run.get("attempts") or [{"machine": run["machine"]}]
+    names = [_machine_name(attempt["machine"], known) for attempt in attempts]
     return ", then ".join(dict.fromkeys(names))
 
 

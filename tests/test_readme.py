@@ -160,12 +160,13 @@ def test_runs_on_line_says_which_machine_ran_which_runs():
     xeon = {"cpu": "Xeon", "cpu_count": 2, "torch_threads": 1}
     epyc = {"cpu": "EPYC", "cpu_count": 2, "torch_threads": 1, "precision": "fp32"}
     runs = [{**_run("ppo", None, "state", 0.1, 1.0, 1.0, seed=seed), "machine": xeon} for seed in range(3)]
-    assert readme_results.runs_on_line(runs) == "Runs on: Xeon (2 cores, 1 torch threads)."
+    # the model-free baselines always run fp32, said where their records predate recording it
+    assert readme_results.runs_on_line(runs) == "Runs on: Xeon (2 cores, 1 torch threads, fp32)."
     runs += [{**_run("latent_barrier", "barrier", "pixels", 0.1, 1.0, 1.0, seed=seed), "machine": epyc} for seed in (1, 0)]
     resumed = {"machine": epyc, "attempts": [{"machine": xeon}, {"machine": epyc}, {"machine": epyc}]}
     runs.append({**_run("latent_barrier", "none", "pixels", 0.1, 1.0, 1.0, seed=2), **resumed})
     assert readme_results.runs_on_line(runs) == (
-        "Runs on: Xeon (2 cores, 1 torch threads), except these. "
+        "Runs on: Xeon (2 cores, 1 torch threads, fp32), except these. "
         "EPYC (2 cores, 1 torch threads, fp32): `latent_barrier-barrier@pixels` at 10,000 steps, seeds 0, 1. "
         "Xeon (2 cores, 1 torch threads), then EPYC (2 cores, 1 torch threads, fp32): "
         "`latent_barrier-none@pixels` at 10,000 steps, seed 2."
