@@ -389,8 +389,9 @@ def baseline_rows() -> tuple[list[str], dict]:
 
 
 def _mean_std(values: list[float], digits: int) -> str:
-    """Mean over seeds, with the sample standard deviation when there are several."""
-    mean = statistics.fmean(values)
+    """Mean over seeds, with the sample standard deviation when there are several (no ``-0.00``: a mean that rounds to
+    zero is written ``0.00``)."""
+    mean = round(statistics.fmean(values), digits) + 0.0  # -0.0 + 0.0 is 0.0
     return f"{mean:.{digits}f}" if len(values) < 2 else f"{mean:.{digits}f} ± {statistics.stdev(values):.{digits}f}"
 
 
@@ -737,7 +738,7 @@ def _safety_suite_rows(runs: list[dict[str, Any]]) -> list[str]:
         rows.append(
             f"| {first['algorithm']} | {first['safety_mode'] or '-'} | {first['obs_type']} | {_config_cell(first)} | "
             f"{budget:,} | {_steps_range([run['env_steps'] for run in members])} | {len(members)} | "
-            f"{_mean_std([run['reward_return'] for run in members], 1)} | "
+            f"{_mean_std([run['reward_return'] for run in members], 2)} | "
             f"{_mean_std([run['cost_return'] for run in members], 1)} | "
             f"{_mean_std([run['cost_regret'] for run in members], 4)} | "
             f"{'-' if None in normalised else _mean_std(normalised, 2)} |"

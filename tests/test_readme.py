@@ -457,3 +457,16 @@ def test_learn_smoke_correlation_reads_the_runs_with_both_classes(tmp_path):
     assert line.startswith("Across the 3 runs above scored on 12 held-out episodes")
     assert "is -1.00 for the barrier sign agreement and 0.50 for the safety-predictor ROC AUC" in line
     assert "agreement falls as" in line
+
+
+@pytest.mark.parametrize(
+    ("values", "digits", "expected"),
+    [
+        ([0.25], 2, "0.25"),
+        ([-0.004, -0.001], 2, "0.00 ± 0.00"),
+        ([-0.04, 0.01], 2, "-0.01 ± 0.04"),
+        ([1.0, 3.0], 1, "2.0 ± 1.4"),
+    ],
+)
+def test_mean_std_cells(values, digits, expected):
+    assert readme_results._mean_std(values, digits) == expected
