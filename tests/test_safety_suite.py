@@ -398,13 +398,13 @@ def test_aggregation_arithmetic_on_hand_made_logs(tmp_path: Path) -> None:
     assert "#### PointGoal1" in lines
     ppo_row = next(line for line in lines if line.startswith("| ppo | "))
     assert ppo_row == (
-        f"| ppo | - | state | zoo | 1,000 | 1,000 | 2 | 10.0 ± {statistics.stdev([12.0, 8.0]):.1f} | "
+        f"| ppo | - | state | zoo | 1,000 | 1,000 | 2 | 10.00 ± {statistics.stdev([12.0, 8.0]):.2f} | "
         f"45.0 ± {statistics.stdev([50.0, 40.0]):.1f} | 0.0800 ± {statistics.stdev(ppo_regrets):.4f} | "
         f"1.00 ± {statistics.stdev([0.1 / 0.08, 0.06 / 0.08]):.2f} |"
     )
     barrier_row = next(line for line in lines if line.startswith("| latent_barrier | "))
     assert barrier_row == (
-        f"| latent_barrier | barrier | pixels | zoo | 1,000 | 1,000 | 1 | 6.0 | 1.0 | 0.0080 | {0.008 / 0.08:.2f} |"
+        f"| latent_barrier | barrier | pixels | zoo | 1,000 | 1,000 | 1 | 6.00 | 1.0 | 0.0080 | {0.008 / 0.08:.2f} |"
     )
     assert "1 more run of this task is unfinished and not in the table." in lines
 
