@@ -84,7 +84,9 @@ Resuming and concurrency:
   less cost than ``total_cost``, and ``training_episodes`` counts only the logged episodes.
 
 Aggregation: ``--aggregate-only`` (and the end of a grid) rewrites each task's ``<Task>.json`` whole, and its
-figures, from the run folders under ``--runs-dir`` only: runs logged elsewhere drop out of it. The run folders are
+figures, from the run folders under ``--runs-dir`` only: runs logged elsewhere drop out of it. They go to
+``--results-dir``: by default ``benchmarks/results`` for the default ``--runs-dir``, and the ``--runs-dir`` itself
+for any other, so a trial grid in a scratch folder leaves the committed results as they are. The run folders are
 the source of truth (those of the paper's numbers are committed under ``benchmarks/results/safety_suite``; their
 checkpoints are not); the JSON files and figures can always be rebuilt from them. ``<Task>.json`` holds finished
 runs at their budgets; ``benchmarks/cost_regret_so_far.py`` reads runs of every budget, finished or not, at equal
@@ -1409,6 +1411,15 @@ def _check_frequencies(parser: argparse.ArgumentParser, options: argparse.Namesp
         parser.error(f"--threads must be 0 (torch's default) or a number of threads, got {options.threads}.")
 
 
+def results_dir_for(runs_dir: Path) -> Path:
+    """
+    :param runs_dir: a grid's runs folder
+    :return: where its aggregate goes when ``--results-dir`` is not given: :data:`RESULTS` for :data:`RUNS`, the
+        runs folder itself for any other, since an aggregate holds the runs of its runs folder only
+    """
+    return RESULTS if runs_dir.resolve() == RUNS.resolve() else runs_dir
+
+
 def run_one_main(argv: Sequence[str]) -> None:
     """
     ``run-one``: one run in this process.
@@ -1482,7 +1493,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--budgets", nargs="+", type=int, default=[100_000], help="env steps per run")
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time")
-    parser.add_argument("--results-dir", type=Path, default=RESULTS, help="where <Task>.json and the figures go")
+    parser.add_argument(
+        "--results-dir",
+        type=Path,
+        default=None,
+        help=f"where <Task>.json and the figures go (default: {RESULTS} for the default --runs-dir, else the --runs-dir "
+        "itself, so that a grid run elsewhere does not rewrite the committed results from its own runs only)",
+    )
     parser.add_argument(
         "--aggregate-only",
         action="store_true",
@@ -1493,6 +1510,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     _add_run_options(parser)
     options = parser.parse_args(arguments)
     _check_frequencies(parser, options)
+    if options.results_dir is None:
+        options.results_dir = results_dir_for(options.runs_dir)
     from safety_suite_results import aggregate
 
     if options.aggregate_only:

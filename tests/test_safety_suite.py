@@ -409,6 +409,31 @@ def test_aggregation_arithmetic_on_hand_made_logs(tmp_path: Path) -> None:
     assert "1 more run of this task is unfinished and not in the table." in lines
 
 
+def test_a_scratch_runs_dir_aggregates_next_to_its_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without ``--results-dir``, only the default runs folder rewrites the default results folder."""
+    committed_runs, committed_results = tmp_path / "committed" / "runs", tmp_path / "committed" / "results"
+    monkeypatch.setattr(safety_suite, "RUNS", committed_runs)
+    monkeypatch.setattr(safety_suite, "RESULTS", committed_results)
+    scratch = tmp_path / "scratch"
+    for runs_dir in (committed_runs, scratch):
+        write_run(runs_dir, "ppo", 0, [(0, [0.0, 1.0], [4.0, 6.0]), (1000, [10.0, 14.0], [40.0, 60.0])], total_cost=100.0)
+    write_run(scratch, "ppo", 1, [(0, [0.0, 1.0], [4.0, 6.0]), (1000, [10.0, 14.0], [40.0, 60.0])], total_cost=50.0)
+
+    safety_suite.main(["--aggregate-only"])
+    assert [run["seed"] for run in json.loads((committed_results / "PointGoal1.json").read_text())["runs"]] == [0]
+    committed = (committed_results / "PointGoal1.json").read_bytes()
+    for _ in range(2):  # the second reads a runs folder that holds the first's JSON and figures
+        safety_suite.main(["--aggregate-only", "--runs-dir", str(scratch)])
+    assert (committed_results / "PointGoal1.json").read_bytes() == committed
+    assert sorted(run["seed"] for run in json.loads((scratch / "PointGoal1.json").read_text())["runs"]) == [0, 1]
+    assert (scratch / "PointGoal1_cost_return.png").stat().st_size > 0
+    # The default runs folder named another way is the default still.
+    (committed_results / "PointGoal1.json").unlink()
+    safety_suite.main(["--aggregate-only", "--runs-dir", str(committed_runs / ".." / "runs")])
+    assert (committed_results / "PointGoal1.json").exists()
+    assert safety_suite.results_dir_for(scratch) == scratch
+
+
 def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_tag_and_env(tmp_path: Path) -> None:
     evaluations = [(1000, [1.0, 1.0], [0.0, 0.0])]
     # ppo runs of three configurations (labels sorted: ppo@state, ppo@state-long, ppo@state-tiny); Cost Regret
