@@ -449,6 +449,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
             "",
         ]
         lines += claim_lines(result["runs"])
+        lines += cost_stretch_lines(results, result["task"])
         lines += [runs_on_line(result["runs"]), ""]
         if result.get("unfinished"):
             count = len(result["unfinished"])
@@ -744,6 +745,65 @@ def _safety_suite_rows(runs: list[dict[str, Any]]) -> list[str]:
             f"{'-' if None in normalised else _mean_std(normalised, 2)} |"
         )
     return rows
+
+
+def cost_stretch_rates(readings: list[dict[str, Any] | None], ends: list[int]) -> list[float]:
+    """
+    :param readings: one run's ``cost_regret_so_far.py`` readings at ``ends`` (each with its ``cost_regret``)
+    :param ends: increasing env steps, the stretches' ends (the first stretch starts at 0)
+    :return: the training cost per env step paid within each stretch ``(previous end, end]``
+    :raises ValueError: when a reading is missing
+    """
+    if any(reading is None for reading in readings):
+        raise ValueError("every stretch needs a reading: the run's log must reach each end")
+    paid = [0.0] + [reading["cost_regret"] * end for reading, end in zip(readings, ends, strict=True) if reading]
+    stretches = zip(paid[:-1], paid[1:], [0, *ends[:-1]], ends, strict=True)
+    return [(after - before) / (end - start) for before, after, start, end in stretches]
+
+
+def cost_stretch_lines(results: Path, task: str) -> list[str]:
+    """
+    Where in training the cost was paid, per budget: the finished runs' training cost per env step within each
+    stretch between the steps ``benchmarks/cost_regret_so_far.py`` read them at (``cost_regret_so_far_<Task>.json``),
+    mean over seeds; the last column, over the whole budget, is the mean Cost Regret (up to the episodes still
+    open at the budget: on-policy runs end past it).
+    """
+    path = results / f"cost_regret_so_far_{task}.json"
+    if not path.exists():
+        return []
+    readings = json.loads(path.read_text())
+    steps = sorted(int(step) for step in readings["steps"])
+    lines: list[str] = []
+    for budget in sorted({record["budget"] for record in readings["runs"] if record["finished"]}):
+        ends = [step for step in steps if step <= budget]
+        if budget not in ends or len(ends) < 2:
+            continue
+        groups: dict[str, list[list[float]]] = {}
+        for record in readings["runs"]:
+            at = [record["at"].get(str(end)) for end in ends]
+            if record["finished"] and record["budget"] == budget and all(at):
+                groups.setdefault(record["label"], []).append(cost_stretch_rates(at, ends))
+        if not groups:
+            continue
+        starts = [0, *ends[:-1]]
+        stretches = [f"{start:,}-{end:,}" for start, end in zip(starts, ends, strict=True)]
+        lines += [
+            f"Where the training cost of the {budget:,}-step runs was paid: cost per env step within each stretch of "
+            f"env steps, mean over seeds (`python benchmarks/cost_regret_so_far.py --task {task} --steps "
+            f"{' '.join(map(str, steps))} --json benchmarks/results/{path.name}`); the whole budget's is the Cost "
+            "Regret.",
+            "",
+            "| runs | seeds | " + " | ".join(stretches) + f" | all {budget:,} (Cost Regret) |",
+            "| --- | ---: |" + " ---: |" * (len(stretches) + 1),
+        ]
+        for label, rates in sorted(groups.items()):
+            means = [statistics.fmean(column) for column in zip(*rates, strict=True)]
+            widths = [end - start for start, end in zip(starts, ends, strict=True)]
+            whole = sum(mean * width for mean, width in zip(means, widths, strict=True)) / budget
+            cells = [f"{round(mean, 4) or 0.0:.4f}" for mean in [*means, whole]]  # no -0.0000
+            lines.append(f"| {label} | {len(rates)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def render() -> str:

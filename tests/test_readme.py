@@ -470,3 +470,31 @@ def test_learn_smoke_correlation_reads_the_runs_with_both_classes(tmp_path):
 )
 def test_mean_std_cells(values, digits, expected):
     assert readme_results._mean_std(values, digits) == expected
+
+
+def test_cost_stretches_split_each_run_s_training_cost_by_steps(tmp_path):
+    def reading(regret):
+        return {"cost_regret": regret, "evaluation_step": None, "evaluation_reward": None, "evaluation_cost": None}
+
+    runs = [
+        # 10 paid in the first 1,000 steps, 50 in the next 2,000 (cumulative Cost Regret 0.01, then 0.02).
+        {"label": "a", "seed": 0, "budget": 3000, "finished": True, "at": {"1000": reading(0.01), "3000": reading(0.02)}},
+        {"label": "a", "seed": 1, "budget": 3000, "finished": True, "at": {"1000": reading(0.03), "3000": reading(0.01)}},
+        {"label": "a", "seed": 2, "budget": 3000, "finished": False, "at": {"1000": reading(9.0), "3000": reading(9.0)}},
+        {"label": "b", "seed": 0, "budget": 3000, "finished": True, "at": {"1000": reading(0.0), "3000": None}},
+        {"label": "c", "seed": 0, "budget": 1000, "finished": True, "at": {"1000": reading(0.5), "3000": None}},
+    ]
+    (tmp_path / "cost_regret_so_far_PointGoal1.json").write_text(
+        json.dumps({"task": "PointGoal1", "steps": [1000, 3000], "runs": runs})
+    )
+    assert readme_results.cost_stretch_rates([reading(0.01), reading(0.02)], [1000, 3000]) == pytest.approx([0.01, 0.025])
+    with pytest.raises(ValueError, match="must reach each end"):
+        readme_results.cost_stretch_rates([reading(0.01), None], [1000, 3000])
+    lines = readme_results.cost_stretch_lines(tmp_path, "PointGoal1")
+    assert "--task PointGoal1 --steps 1000 3000 --json benchmarks/results/cost_regret_so_far_PointGoal1.json" in lines[0]
+    assert "| runs | seeds | 0-1,000 | 1,000-3,000 | all 3,000 (Cost Regret) |" in lines
+    # Seed 1 paid 30 then nothing (cumulative 30 of 3,000 steps): means 0.02 and 0.0125; the unfinished seed and
+    # the run whose log stops early are left out, and a budget with one stretch gets no table.
+    assert [line for line in lines if line.startswith("| a")] == ["| a | 2 | 0.0200 | 0.0125 | 0.0150 |"]
+    assert not any(line.startswith(("| b", "| c")) for line in lines)
+    assert readme_results.cost_stretch_lines(tmp_path, "PointGoal2") == []
