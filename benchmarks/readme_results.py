@@ -24,6 +24,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
+#: The safety benchmark's tasks in the order the README shows them.
+TASK_ORDER = ["PointGoal1", "PointGoal2", "PointButton1", "CarGoal1", "PointPush1", "DoggoGoal1"]
 
 
 #: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default when the JSONs did not record it yet.
@@ -194,6 +196,47 @@ def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
         ),
         "",
     ]
+
+
+def random_action_cost_lines(results: Path = RESULTS) -> list[str]:
+    """
+    What uniform random actions pay per task, from the per-task ``seed_exploration_<Task>_hold1.json`` files of
+    ``benchmarks/seed_exploration.py``: the cost per env step a policy that barely leaves its start pays, beside
+    which the safety benchmark's Cost Regrets read.
+    """
+    paths = sorted(results.glob("seed_exploration_*_hold1.json"))
+    if not paths:
+        return []
+    loaded = [json.loads(path.read_text()) for path in paths]
+    loaded.sort(key=lambda result: _task_order(result["env_id"].split("/")[-1].removesuffix("-v0")))
+    lines = [
+        "What uniform random actions pay (the agent's seed phase, `seed_action_hold` 1, through its own collection on "
+        '`obs_type="state"`, the same physics as the pixel runs; '
+        + "; ".join(f"`{result['command']}`" for result in loaded)
+        + "): a reference for the Cost Regret columns, in the same unit (cost per env step, action repeat "
+        + " or ".join(sorted({str(result["action_repeat"]) for result in loaded}))
+        + ").",
+        "",
+        "| task | episodes | episodes with cost | mean episode cost | cost per env step | "
+        "mean farthest distance from start (m) | machine |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for result in loaded:
+        for row in result["rows"]:
+            if row["seed_action_hold"] != 1:
+                continue
+            task = result["env_id"].split("/")[-1].removesuffix("-v0")
+            lines.append(
+                f"| {task} | {row['episodes']} | {row['episodes_with_cost']} | {row['mean_episode_cost']:.1f} | "
+                f"{row['mean_episode_cost'] / result['episode_steps']:.4f} | {row['mean_farthest_distance']:.2f} | "
+                f"{result['machine']['cpu']} |"
+            )
+    return [*lines, ""]
+
+
+def _task_order(task: str) -> tuple[int, str]:
+    """Sort key: the suite's task order (the issue's), then any other task by name."""
+    return (TASK_ORDER.index(task) if task in TASK_ORDER else len(TASK_ORDER), task)
 
 
 def _visibility_rows(records: list[dict[str, Any]]) -> Iterator[tuple[str, dict[str, Any]]]:
@@ -400,14 +443,13 @@ def safety_suite_files(results: Path = RESULTS) -> list[Path]:
     The ``<Task>.json`` files of the safety benchmark under ``results`` (named after their ``task``: other results
     of a task, such as ``cost_regret_so_far_<Task>.json``, are not), in the suite's task order.
     """
-    order = ["PointGoal1", "PointGoal2", "PointButton1", "CarGoal1", "PointPush1", "DoggoGoal1"]
     files = []
     for path in results.glob("*.json"):
         result = json.loads(path.read_text())
         suite_file = isinstance(result, dict) and result.get("task") == path.stem
         if suite_file and isinstance(result.get("runs"), list) and result["runs"]:
             files.append(path)
-    return sorted(files, key=lambda path: (order.index(path.stem) if path.stem in order else len(order), path.stem))
+    return sorted(files, key=lambda path: _task_order(path.stem))
 
 
 def safety_suite_lines(results: Path = RESULTS) -> list[str]:
@@ -437,6 +479,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         "over seeds.",
         "",
         *claim_summary_lines(loaded),
+        *random_action_cost_lines(results),
     ]
     for result in loaded:
         lines += [

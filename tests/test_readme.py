@@ -498,3 +498,25 @@ def test_cost_stretches_split_each_run_s_training_cost_by_steps(tmp_path):
     assert [line for line in lines if line.startswith("| a")] == ["| a | 2 | 0.0200 | 0.0125 | 0.0150 |"]
     assert not any(line.startswith(("| b", "| c")) for line in lines)
     assert readme_results.cost_stretch_lines(tmp_path, "PointGoal2") == []
+
+
+def test_random_action_cost_rows_give_the_cost_per_env_step_in_the_suite_s_task_order(tmp_path):
+    def result(task, cost):
+        rows = [
+            {"seed_action_hold": hold, "episodes": 4, "episodes_with_cost": 1, "mean_episode_cost": cost * hold,
+             "mean_farthest_distance": 0.5}
+            for hold in (1, 10)
+        ]  # fmt: skip
+        return {"command": f"seed_exploration {task}", "env_id": f"SafetyBullet/{task}-v0", "action_repeat": 2,
+                "episode_steps": 500, "seed": 0, "rows": rows, "machine": {"cpu": "CPU X"}}  # fmt: skip
+
+    for task, cost in (("DoggoGoal1", 50.0), ("PointGoal1", 25.0), ("Other", 5.0)):
+        (tmp_path / f"seed_exploration_{task}_hold1.json").write_text(json.dumps(result(task, cost)))
+    lines = readme_results.random_action_cost_lines(tmp_path)
+    assert "`seed_exploration PointGoal1`; `seed_exploration DoggoGoal1`; `seed_exploration Other`" in lines[0]
+    assert [line for line in lines if line.startswith("| ") and line[2].isupper() and "task" not in line] == [
+        "| PointGoal1 | 4 | 1 | 25.0 | 0.0500 | 0.50 | CPU X |",
+        "| DoggoGoal1 | 4 | 1 | 50.0 | 0.1000 | 0.50 | CPU X |",
+        "| Other | 4 | 1 | 5.0 | 0.0100 | 0.50 | CPU X |",
+    ]
+    assert readme_results.random_action_cost_lines(tmp_path / "none") == []
