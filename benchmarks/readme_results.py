@@ -183,7 +183,7 @@ def seed_exploration_lines(results: Path = RESULTS) -> list[str]:
         return []
     result = json.loads(path.read_text())
     return [
-        f"Random seed episodes on {result['env_id'].split('/')[-1].removesuffix('-v0')}, action repeat "
+        f"Random seed episodes on {_task_of(result['env_id'])}, action repeat "
         f"{result['action_repeat']}, through the agent's own collection (`{result['command']}`; file "
         f"`{_shown(path)}`):",
         "",
@@ -208,7 +208,7 @@ def random_action_cost_lines(results: Path = RESULTS) -> list[str]:
     if not paths:
         return []
     loaded = [json.loads(path.read_text()) for path in paths]
-    loaded.sort(key=lambda result: _task_order(result["env_id"].split("/")[-1].removesuffix("-v0")))
+    loaded.sort(key=lambda result: _task_order(_task_of(result["env_id"])))
     lines = [
         "What uniform random actions pay (the agent's seed phase, `seed_action_hold` 1, through its own collection on "
         '`obs_type="state"`, the same physics as the pixel runs; '
@@ -225,13 +225,18 @@ def random_action_cost_lines(results: Path = RESULTS) -> list[str]:
         for row in result["rows"]:
             if row["seed_action_hold"] != 1:
                 continue
-            task = result["env_id"].split("/")[-1].removesuffix("-v0")
             lines.append(
-                f"| {task} | {row['episodes']} | {row['episodes_with_cost']} | {row['mean_episode_cost']:.1f} | "
+                f"| {_task_of(result['env_id'])} | {row['episodes']} | {row['episodes_with_cost']} | "
+                f"{row['mean_episode_cost']:.1f} | "
                 f"{row['mean_episode_cost'] / result['episode_steps']:.4f} | {row['mean_farthest_distance']:.2f} | "
                 f"{result['machine']['cpu']} |"
             )
     return [*lines, ""]
+
+
+def _task_of(env_id: str) -> str:
+    """``SafetyBullet/PointGoal1-v0`` -> ``PointGoal1``."""
+    return env_id.split("/")[-1].removesuffix("-v0")
 
 
 def _task_order(task: str) -> tuple[int, str]:
@@ -825,7 +830,8 @@ def cost_stretch_lines(results: Path, task: str) -> list[str]:
         for record in readings["runs"]:
             at = [record["at"].get(str(end)) for end in ends]
             if record["finished"] and record["budget"] == budget and all(at):
-                groups.setdefault(record["label"], []).append(cost_stretch_rates(at, ends))
+                # The stretches' rates, then the run's Cost Regret over the whole budget.
+                groups.setdefault(record["label"], []).append([*cost_stretch_rates(at, ends), at[-1]["cost_regret"]])
         if not groups:
             continue
         starts = [0, *ends[:-1]]
@@ -840,11 +846,8 @@ def cost_stretch_lines(results: Path, task: str) -> list[str]:
             "| --- | ---: |" + " ---: |" * (len(stretches) + 1),
         ]
         for label, rates in sorted(groups.items()):
-            means = [statistics.fmean(column) for column in zip(*rates, strict=True)]
-            widths = [end - start for start, end in zip(starts, ends, strict=True)]
-            whole = sum(mean * width for mean, width in zip(means, widths, strict=True)) / budget
-            cells = [f"{round(mean, 4) or 0.0:.4f}" for mean in [*means, whole]]  # no -0.0000
-            lines.append(f"| {label} | {len(rates)} | " + " | ".join(cells) + " |")
+            means = [round(statistics.fmean(column), 4) + 0.0 for column in zip(*rates, strict=True)]  # no -0.0000
+            lines.append(f"| {label} | {len(rates)} | " + " | ".join(f"{mean:.4f}" for mean in means) + " |")
         lines.append("")
     return lines
 
