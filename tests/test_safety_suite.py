@@ -26,6 +26,7 @@ SUITE = ROOT / "benchmarks" / "safety_suite.py"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import cost_regret_so_far  # noqa: E402
+import train_log_means  # noqa: E402
 import readme_results  # noqa: E402
 import safety_suite  # noqa: E402
 import safety_suite_results  # noqa: E402
@@ -689,3 +690,34 @@ def test_grid_expands_modes_and_default_observations() -> None:
     hyperparams, env_kwargs = safety_suite.zoo_overrides(barrier_run)
     assert env_kwargs["obs_type"] == "pixels" and "policy" not in hyperparams
     assert hyperparams == {**safety_suite.PRESETS["small"]["latent_barrier"], "safety_mode": "barrier"}
+
+
+def test_train_log_means_average_each_stretch_without_the_rows_a_resumed_attempt_redid(tmp_path: Path) -> None:
+    evaluations: list[tuple[int, list[float], list[float]]] = [(0, [0.0, 0.0], [0.0, 0.0])]
+    run_dir = write_run(tmp_path, "latent_barrier", 0, evaluations, 1.0, safety_mode="none", obs_type="pixels")
+    columns = ["time/total_timesteps", "train/a", "train/b"]
+    attempts = {
+        0: [[100, "", ""], [200, 1.0, 0.5], [300, 3.0, 0.5], [400, 99.0, 99.0]],  # 400: redone by the attempt from 300
+        300: [[400, 5.0, 1.0], [500, 7.0, ""]],
+    }
+    for start, rows in attempts.items():
+        folder = run_dir / "sb3_logs" / f"from_step_{start}"
+        folder.mkdir(parents=True)
+        with open(folder / "progress.csv", "w", newline="") as file:
+            csv.writer(file).writerows([columns, *rows])
+
+    rows = train_log_means.log_rows(run_dir)
+    assert [row["time/total_timesteps"] for row in rows] == ["100", "200", "300", "400", "500"]
+    assert train_log_means.stretch_means(rows, "train/a", [300, 600]) == pytest.approx([2.0, 6.0])
+    # A sum of columns counts only the rows that log every one of them; a stretch without any is None.
+    assert train_log_means.stretch_means(rows, "train/a+train/b", [300, 600, 900]) == [2.5, 6.0, None]
+    with pytest.raises(ValueError, match=r"the logs have no such column; give logged ones, e\.g\. train/a, train/b"):
+        train_log_means.stretch_means(rows, "train/c", [300])
+    label = run_dir.parent.name
+    train_log_means.main(
+        ["--runs-dir", str(tmp_path), "--labels", label, "--keys", "train/a", "--stretches", "600", "300",
+         "--json", str(tmp_path / "means.json")]
+    )  # fmt: skip
+    written = json.loads((tmp_path / "means.json").read_text())
+    assert written["stretches"] == [300, 600]
+    assert written["runs"] == [{"label": label, "seed": 0, "budget": 1000, "means": {"train/a": [2.0, 6.0]}}]
