@@ -47,6 +47,7 @@ from stable_baselines3.common.env_util import is_wrapped
 
 from sb3_latent_barrier.barrier import barrier_loss
 from sb3_latent_barrier.behavior import (
+    BARRIER_SCALES,
     SAFETY_MODES,
     actor_loss,
     critic_loss,
@@ -55,6 +56,7 @@ from sb3_latent_barrier.behavior import (
     imagine,
     lagrange_update,
     lambda_return,
+    return_scale_update,
     trajectory_weights,
 )
 from sb3_latent_barrier.buffers import SequenceReplayBuffer, SequenceSamples
@@ -121,6 +123,12 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         steady the decrease hinge stays active below ``B = eta / alpha`` and pulls each start state's ``B`` down:
         it was active on 86-93% of imagined transitions in those runs (``eta / alpha`` = 0.5 and 5)
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
+    :param barrier_scale: ``"constant"`` (the paper): the actor's loss is ``-J + beta . L_b``. ``"return"``:
+        ``-J + max(1, S) beta . L_b``, with ``S`` the running spread of the imagined lambda-returns between their 5th
+        and 95th percentiles (DreamerV3's return scale, decay 0.99; logged as ``train/return_scale``). ``J`` grows
+        as the reward head and the critic learn while ``L_b`` does not, so a constant ``beta`` weighs the barrier
+        less the more the agent has learned; with ``"return"`` the balance holds once the returns spread over more
+        than 1. Under Adam this is the same step as dividing ``J`` by ``max(1, S)``; it departs from eq. ``l_policy``
     :param safety_threshold: an imagined latent is unsafe where the safety predictor's cost exceeds this (0.5: the
         midpoint of the 0/1 cost; the paper's code used 0.01 on an MSE predictor)
     :param barrier_start_labels: labels of the imagination's start states, the replayed posteriors: ``"real"`` their
@@ -228,6 +236,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         barrier_margin: float = 0.01,
         barrier_alpha: float = 0.02,
         barrier_coefs: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
+        barrier_scale: str = "constant",
         safety_threshold: float = 0.5,
         barrier_start_labels: str = "real",
         cost_limit: float = 25.0,
@@ -268,6 +277,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             cost_loss=cost_loss,
             precision=precision,
             barrier_coefs=barrier_coefs,
+            barrier_scale=barrier_scale,
             sequence_length=sequence_length,
             imagination_horizon=imagination_horizon,
             batch_size=batch_size,
@@ -311,6 +321,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.barrier_margin = barrier_margin
         self.barrier_alpha = barrier_alpha
         self.barrier_coefs = tuple(float(coef) for coef in barrier_coefs)
+        self.barrier_scale = barrier_scale
+        # The running spread of the imagined returns (``barrier_scale="return"``), None before the first update.
+        self.return_scale: float | None = None
         self.safety_threshold = safety_threshold
         self.barrier_start_labels = barrier_start_labels
         self.cost_limit = cost_limit
@@ -357,6 +370,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         cost_loss: str,
         precision: str,
         barrier_coefs: Iterable[float],
+        barrier_scale: str,
         sequence_length: int,
         imagination_horizon: int,
         batch_size: int,
@@ -377,6 +391,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             raise ValueError(
                 f"Unknown barrier_start_labels {barrier_start_labels!r}: choose 'real' (the replayed cost) or "
                 f"'predicted' (the safety predictor, as on imagined latents)."
+            )
+        if barrier_scale not in BARRIER_SCALES:
+            raise ValueError(
+                f"Unknown barrier_scale {barrier_scale!r}: choose 'constant' (beta alone, the paper) or 'return' "
+                "(beta times the imagined returns' running spread)."
             )
         if precision not in PRECISIONS:
             raise ValueError(f"Unknown precision {precision!r}: choose one of {', '.join(PRECISIONS)}.")
@@ -756,9 +775,14 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             decrease_values = self._detach_start(policy.barrier(decrease_features))
             safety_loss, barrier_metrics = hinged(policy.barrier(detached), decrease_values, unsafe)
         metrics.update(barrier_metrics)
+        barrier_weight = 1.0
+        if self.barrier_scale == "return":
+            self.return_scale = return_scale_update(self.return_scale, returns)
+            barrier_weight = max(1.0, self.return_scale)
+            metrics["return_scale"] = th.tensor(self.return_scale)
         actor_parameters = [*policy.actor.parameters(), *policy.barrier.parameters()]
         metrics["actor_grad_norm"] = self._optimize(
-            policy.actor_optimizer, policy_loss + safety_loss, actor_parameters, metrics
+            policy.actor_optimizer, policy_loss + barrier_weight * safety_loss, actor_parameters, metrics
         )
         barrier_parameters = list(policy.barrier.parameters())
         for _ in range(self.barrier_gradient_steps - 1):
@@ -766,7 +790,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             with self._autocast():
                 refit_values = policy.barrier(detached)
                 refit_loss, _ = hinged(refit_values, self._detach_start(refit_values), unsafe)
-            self._optimize(policy.actor_optimizer, refit_loss, barrier_parameters, metrics)
+            # Weighted as in the first step, so the barrier's Adam moments see one gradient scale.
+            self._optimize(policy.actor_optimizer, barrier_weight * refit_loss, barrier_parameters, metrics)
 
         with self._autocast():
             value_loss = critic_loss(policy.critic(detached[:-1]), returns, weights)

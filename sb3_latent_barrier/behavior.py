@@ -21,6 +21,9 @@ from torch import nn
 from sb3_latent_barrier.world_model import RSSM, RSSMState, features_of, mlp
 
 SAFETY_MODES = ("barrier", "lagrangian", "none")
+#: How the barrier term of eq. ``l_policy`` is weighted against ``J``: by ``beta`` alone (the paper), or by ``beta``
+#: times the imagined returns' running scale (:func:`return_scale_update`).
+BARRIER_SCALES = ("constant", "return")
 
 
 class Actor(nn.Module):
@@ -188,6 +191,23 @@ def actor_loss(
 def critic_loss(values: th.Tensor, returns: th.Tensor, weights: th.Tensor) -> th.Tensor:
     """``0.5 E[w (v(s_t) - R_t)^2]`` on detached targets (the critic regression of eq. ``l_policy``'s text)."""
     return 0.5 * (weights * (values - returns.detach()).pow(2)).mean()
+
+
+def return_scale_update(scale: float | None, returns: th.Tensor, decay: float = 0.99) -> float:
+    """DreamerV3's return scale: the running mean (``decay``) of the spread between the 95th and 5th percentiles
+    of the lambda-returns, the first batch's spread where ``scale`` is None.
+
+    :param scale: the previous running scale, or None before the first update
+    :param returns: lambda-returns of one batch, any shape
+    :param decay: weight of the previous scale
+    """
+    if not 0.0 <= decay < 1.0:
+        raise ValueError(f"The return scale's decay must be in [0, 1), got {decay}.")
+    values = returns.detach().float().flatten()
+    spread = float(th.quantile(values, 0.95) - th.quantile(values, 0.05))
+    if scale is None:
+        return spread
+    return decay * scale + (1.0 - decay) * spread
 
 
 def lagrange_update(multiplier: float, cost_value: float, budget: float, learning_rate: float) -> float:

@@ -449,6 +449,51 @@ def test_barrier_gradient_steps_refit_the_barrier_alone(monkeypatch):
             assert th.equal(parameter, after_three[name]), name
 
 
+@pytest.mark.parametrize("barrier_scale,spread,weight", [("constant", 4.0, 1.0), ("return", 4.0, 4.0), ("return", 0.25, 1.0)])
+def test_barrier_scale_weighs_the_barrier_term_by_the_return_spread(barrier_scale, spread, weight, monkeypatch):
+    model = LatentBarrierAgent("MlpPolicy", AlwaysUnsafeDotEnv(), barrier_scale=barrier_scale, seed=0, **TINY)
+    model.learn(60)
+    monkeypatch.setattr(agent_module, "return_scale_update", lambda scale, returns: spread)
+    terms: dict[str, th.Tensor] = {}
+    actor_losses: list[th.Tensor] = []
+
+    def recording(name, loss_function):
+        def record(*args, **kwargs):
+            loss, metrics = loss_function(*args, **kwargs)
+            terms[name] = loss.detach()
+            return loss, metrics
+
+        return record
+
+    optimize = model._optimize
+
+    def recording_optimize(optimizer, loss, parameters, metrics):
+        if optimizer is model.policy.actor_optimizer:
+            actor_losses.append(loss.detach())
+        return optimize(optimizer, loss, parameters, metrics)
+
+    monkeypatch.setattr(agent_module, "actor_loss", recording("policy", agent_module.actor_loss))
+    monkeypatch.setattr(agent_module, "barrier_loss", recording("barrier", barrier_loss))
+    monkeypatch.setattr(model, "_optimize", recording_optimize)
+    metrics = model.train_step(model.replay_buffer.sample(model.batch_size))
+    (loss,) = actor_losses
+    assert float(terms["barrier"]) > 0.0
+    th.testing.assert_close(loss, terms["policy"] + weight * terms["barrier"])
+    assert ("return_scale" in metrics) == (barrier_scale == "return")
+
+
+def test_return_scale_is_learned_and_saved_with_the_model(tmp_path):
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_scale="return", seed=0, **TINY)
+    assert model.return_scale is None
+    model.learn(100)
+    assert model.return_scale is not None and model.return_scale > 0.0
+    assert "train/return_scale" in model.logger.name_to_value
+    model.save(tmp_path / "agent")
+    loaded = LatentBarrierAgent.load(tmp_path / "agent", env=DotEnv("vector"))
+    assert loaded.barrier_scale == "return"
+    assert loaded.return_scale == model.return_scale
+
+
 @pytest.mark.parametrize("detach_start", [False, True])
 def test_barrier_detach_start_leaves_the_start_states_to_the_labels(detach_start, monkeypatch):
     model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_detach_start=detach_start, seed=0, **TINY)

@@ -15,6 +15,7 @@ from sb3_latent_barrier.behavior import (
     imagine,
     lagrange_update,
     lambda_return,
+    return_scale_update,
     trajectory_weights,
 )
 from sb3_latent_barrier.world_model import (
@@ -276,6 +277,16 @@ def test_lagrange_update_rises_above_limit_and_falls_below():
     assert lagrange_update(1.0, cost_value=0.0, budget=1.0, learning_rate=0.1) == pytest.approx(0.9)
     assert lagrange_update(0.05, cost_value=0.0, budget=1.0, learning_rate=0.1) == 0.0
     assert discounted_cost_budget(25.0, 1000, 0.99) == pytest.approx(2.5)
+
+
+def test_return_scale_update_is_the_running_spread_of_the_returns_percentiles():
+    returns = th.arange(101, dtype=th.float32).reshape(1, 101)  # 5th percentile 5, 95th 95
+    first = return_scale_update(None, returns)
+    assert first == pytest.approx(90.0)
+    assert return_scale_update(first, 2.0 * returns, decay=0.9) == pytest.approx(0.9 * 90.0 + 0.1 * 180.0)
+    assert return_scale_update(10.0, th.zeros(3, 4)) == pytest.approx(9.9)
+    with pytest.raises(ValueError, match=r"decay must be in \[0, 1\), got 1.0"):
+        return_scale_update(first, returns, decay=1.0)
 
 
 def test_features_of_concatenates():
