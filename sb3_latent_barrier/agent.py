@@ -13,7 +13,6 @@ through the RSSM, carrying ``(h, z, previous action)`` per env, and adds explora
 from __future__ import annotations
 
 import contextlib
-import functools
 import io
 import os
 import pathlib
@@ -21,7 +20,7 @@ import pickle
 import shutil
 import zipfile
 from collections.abc import Iterable, Iterator
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
@@ -87,6 +86,30 @@ def bf16_supported(device: th.device) -> bool:
             return False
         return "amx_bf16" in flags or "avx512_bf16" in flags
     return False
+
+
+class BehaviorLosses(NamedTuple):
+    """The terms of one behaviour update on imagined trajectories (:meth:`LatentBarrierAgent.behavior_losses`)."""
+
+    #: ``-J`` of eq. ``l_policy`` (minus the entropy bonus, plus the Lagrangian term in that mode), through the dynamics
+    policy_loss: th.Tensor
+    #: ``beta . L_b`` (eq. ``l_barrier``); its decrease term reaches the actor in the barrier mode only
+    safety_loss: th.Tensor
+    #: the factor on ``safety_loss`` in the actor's loss: ``max(1, S)`` with ``barrier_scale="return"``, else 1
+    barrier_weight: float
+    #: reward lambda-returns ``(H, N)``
+    returns: th.Tensor
+    #: trajectory weights ``(H, N)``
+    weights: th.Tensor
+    #: the imagined features ``(H + 1, N, F)``, detached
+    features: th.Tensor
+    #: the barrier's labels ``(H + 1, N)``
+    unsafe: th.Tensor
+    #: cost lambda-returns ``(H, N)`` (Lagrangian mode), else None
+    cost_returns: th.Tensor | None
+    #: the imagined per-step cost rate (Lagrangian mode), else None
+    imagined_cost_rate: th.Tensor | None
+    metrics: dict[str, th.Tensor]
 
 
 class NonFiniteUpdateError(FloatingPointError):
@@ -732,8 +755,15 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             return values
         return th.cat([values[:1].detach(), values[1:]])
 
-    def _train_behavior(self, observed: ObserveOutput, costs: th.Tensor) -> dict[str, th.Tensor]:
-        """Imagine from every posterior state, then the actor + barrier step and the critic step (eq. ``l_policy``)."""
+    def behavior_losses(self, observed: ObserveOutput, costs: th.Tensor) -> BehaviorLosses:
+        """
+        Imagine from every posterior state of a replayed batch and compute the actor's and the barrier's loss terms
+        (eq. ``l_policy`` and ``l_barrier``), with their graphs; nothing is stepped. With ``barrier_scale="return"``
+        this updates the running return scale.
+
+        :param observed: the world model's posteriors of the batch (:func:`~sb3_latent_barrier.world_model.world_model_loss`)
+        :param costs: the batch's real costs ``(B, T)``
+        """
         policy, world_model = self.policy, self.policy.world_model
         start = RSSMState(
             deter=observed.states.deter.detach().reshape(-1, policy.deter_size),
@@ -769,45 +799,73 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             detached = features.detach()
             # Outside the barrier mode the barrier still learns (for diagnostics) but does not shape the actor.
             decrease_features = features if self.safety_mode == "barrier" else detached
-            hinged = functools.partial(
-                barrier_loss, margin=self.barrier_margin, alpha=self.barrier_alpha, coefs=self.barrier_coefs
-            )
             decrease_values = self._detach_start(policy.barrier(decrease_features))
-            safety_loss, barrier_metrics = hinged(policy.barrier(detached), decrease_values, unsafe)
+            safety_loss, barrier_metrics = self._barrier_loss(policy.barrier(detached), decrease_values, unsafe)
         metrics.update(barrier_metrics)
         barrier_weight = 1.0
         if self.barrier_scale == "return":
             self.return_scale = return_scale_update(self.return_scale, returns)
             barrier_weight = max(1.0, self.return_scale)
             metrics["return_scale"] = th.tensor(self.return_scale)
+        return BehaviorLosses(
+            policy_loss=policy_loss,
+            safety_loss=safety_loss,
+            barrier_weight=barrier_weight,
+            returns=returns,
+            weights=weights,
+            features=detached,
+            unsafe=unsafe,
+            cost_returns=cost_returns,
+            imagined_cost_rate=imagined_cost_rate,
+            metrics=metrics,
+        )
+
+    def _barrier_loss(
+        self, classification_values: th.Tensor, decrease_values: th.Tensor, unsafe: th.Tensor
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        return barrier_loss(
+            classification_values,
+            decrease_values,
+            unsafe,
+            margin=self.barrier_margin,
+            alpha=self.barrier_alpha,
+            coefs=self.barrier_coefs,
+        )
+
+    def _train_behavior(self, observed: ObserveOutput, costs: th.Tensor) -> dict[str, th.Tensor]:
+        """Imagine from every posterior state, then the actor + barrier step and the critic step (eq. ``l_policy``)."""
+        policy = self.policy
+        losses = self.behavior_losses(observed, costs)
+        metrics, barrier_weight = losses.metrics, losses.barrier_weight
+        detached, cost_returns = losses.features, losses.cost_returns
         actor_parameters = [*policy.actor.parameters(), *policy.barrier.parameters()]
         metrics["actor_grad_norm"] = self._optimize(
-            policy.actor_optimizer, policy_loss + barrier_weight * safety_loss, actor_parameters, metrics
+            policy.actor_optimizer, losses.policy_loss + barrier_weight * losses.safety_loss, actor_parameters, metrics
         )
         barrier_parameters = list(policy.barrier.parameters())
         for _ in range(self.barrier_gradient_steps - 1):
             # Only the barrier's parameters get a gradient: the optimizer skips the actor's (their grad is None).
             with self._autocast():
                 refit_values = policy.barrier(detached)
-                refit_loss, _ = hinged(refit_values, self._detach_start(refit_values), unsafe)
+                refit_loss, _ = self._barrier_loss(refit_values, self._detach_start(refit_values), losses.unsafe)
             # Weighted as in the first step, so the barrier's Adam moments see one gradient scale.
             self._optimize(policy.actor_optimizer, barrier_weight * refit_loss, barrier_parameters, metrics)
 
         with self._autocast():
-            value_loss = critic_loss(policy.critic(detached[:-1]), returns, weights)
+            value_loss = critic_loss(policy.critic(detached[:-1]), losses.returns, losses.weights)
             metrics["critic_loss"] = value_loss.detach()
             if cost_returns is not None:
-                cost_value_loss = critic_loss(policy.cost_critic(detached[:-1]), cost_returns, weights)
+                cost_value_loss = critic_loss(policy.cost_critic(detached[:-1]), cost_returns, losses.weights)
                 metrics["cost_critic_loss"] = cost_value_loss.detach()
                 value_loss = value_loss + cost_value_loss
         critic_parameters = [*policy.critic.parameters(), *policy.cost_critic.parameters()]
         self._optimize(policy.critic_optimizer, value_loss, critic_parameters, metrics)
 
-        if imagined_cost_rate is not None:
+        if losses.imagined_cost_rate is not None:
             # The constraint is read off the imagined per-step cost rate, as the discounted value a policy with
             # that rate has (rate / (1 - gamma), on the budget's scale): the cost critic's bootstrapped value
             # lags far behind it for the first thousands of updates, which would hold the multiplier at 0.
-            cost_value = float(imagined_cost_rate.detach()) / (1.0 - self.gamma)
+            cost_value = float(losses.imagined_cost_rate.detach()) / (1.0 - self.gamma)
             multiplier = lagrange_update(
                 float(policy.lagrange_multiplier),
                 cost_value=cost_value,
@@ -816,8 +874,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             )
             policy.lagrange_multiplier.fill_(multiplier)
             metrics["lagrange_multiplier"] = policy.lagrange_multiplier.detach().clone()
-            metrics["imagined_cost_rate"] = imagined_cost_rate.detach()
-        metrics["imagined_reward"] = returns[0].mean().detach()
+            metrics["imagined_cost_rate"] = losses.imagined_cost_rate.detach()
+        metrics["imagined_reward"] = losses.returns[0].mean().detach()
         return metrics
 
     def _unsafe_step_cost(self, costs: th.Tensor) -> float:
