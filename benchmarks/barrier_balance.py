@@ -1,0 +1,186 @@
+"""
+How the actor's loss of eq. ``l_policy`` balances the return against the barrier, measured on a run's checkpoints.
+
+For each checkpoint (a model saved by SB3's ``CheckpointCallback``, ``rl_model_<N>_steps.zip``), this samples
+batches from the run's replay buffer as it stood at that checkpoint (the rows stored by then: a buffer that never
+wrapped keeps every earlier row where it was, so one late replay buffer serves every earlier checkpoint), computes the
+loss terms of one update exactly as the agent does (:meth:`~sb3_latent_barrier.LatentBarrierAgent.behavior_losses`;
+nothing is stepped) and reports, mean over the batches:
+
+- ``actor_objective``: ``J``, the weighted imagined lambda-return, and ``barrier_loss``: ``beta . L_b``;
+- ``return_grad_norm``: the norm of the gradient ``-J`` (with the entropy bonus) sends into the actor's weights, and
+  ``barrier_grad_norm`` that of the barrier term (times ``max(1, S)`` with ``barrier_scale="return"``), whose
+  decrease term reaches the actor through the imagined dynamics (zero outside the barrier mode);
+  ``barrier_over_return``: their ratio, ``cosine``: the cosine between the two gradients;
+- ``return_spread``: the spread of the batch's lambda-returns between their 5th and 95th percentiles (DreamerV3's
+  return scale before its running mean).
+
+    python benchmarks/barrier_balance.py --checkpoints RUN/checkpoints/rl_model_*_steps.zip \\
+        --replay-buffer RUN/checkpoints/rl_model_replay_buffer_100000_steps.pkl --batches 4 --json OUT.json
+
+A suite run keeps its last ``--keep`` checkpoints; copy the earlier model files aside while it runs to measure them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import statistics
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from machine import cpu_model, load_average, report
+
+from sb3_latent_barrier import LatentBarrierAgent
+from sb3_latent_barrier.behavior import return_scale_update
+from sb3_latent_barrier.buffers import SequenceReplayBuffer
+from sb3_latent_barrier.world_model import world_model_loss
+
+CHECKPOINT_NAME = re.compile(r"rl_model_(\d+)_steps\.zip$")
+
+
+def checkpoint_steps(path: Path) -> int:
+    """:return: the step count in a ``CheckpointCallback`` model file's name"""
+    match = CHECKPOINT_NAME.search(path.name)
+    if match is None:
+        raise ValueError(f"{path} is not named as SB3's CheckpointCallback names models (rl_model_<N>_steps.zip).")
+    return int(match.group(1))
+
+
+def buffer_as_of(buffer: SequenceReplayBuffer, num_timesteps: int) -> None:
+    """
+    Limit ``buffer`` to the rows it held after ``num_timesteps`` steps over all its envs, in place. Each episode
+    begins with a row of its first observation that is not a step, so a stream's rows at that time are the shortest
+    prefix that holds ``num_timesteps / n_envs`` step rows.
+
+    :raises ValueError: where the buffer has wrapped (its oldest rows are gone) or holds fewer steps than that
+    """
+    steps = num_timesteps // buffer.n_envs
+    for env_index in range(buffer.n_envs):
+        stored = int(buffer.stored_steps[env_index])
+        step_rows = np.cumsum(buffer.step_arrays["is_first"][:stored, env_index] <= 0)
+        held = int(step_rows[-1]) if stored else 0
+        if buffer.full_streams[env_index]:
+            raise ValueError(
+                "The replay buffer has wrapped, so it no longer holds the rows as they stood at an earlier checkpoint; "
+                "pass the checkpoint's own replay buffer, or one saved before the run filled its buffer_size."
+            )
+        if held < steps:
+            raise ValueError(
+                f"The replay buffer's env {env_index} holds {held} steps, fewer than the {steps} per env of a checkpoint "
+                f"at {num_timesteps} steps: pass a replay buffer saved at or after that checkpoint."
+            )
+        buffer.positions[env_index] = int(np.searchsorted(step_rows, steps)) + 1
+    buffer._update_summary()
+
+
+def _flat(grads: Sequence[th.Tensor | None], parameters: Sequence[th.Tensor]) -> th.Tensor:
+    return th.cat([(th.zeros_like(p) if g is None else g).float().flatten() for g, p in zip(grads, parameters, strict=True)])
+
+
+def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, float]:
+    """The means over ``batches`` replayed batches of the quantities in the module's docstring."""
+    np.random.seed(seed)
+    th.manual_seed(seed)
+    actor_parameters = list(model.policy.actor.parameters())
+    rows: list[dict[str, float]] = []
+    model.policy.set_training_mode(True)
+    for _ in range(batches):
+        samples = model.replay_buffer.sample(model.batch_size)
+        with th.no_grad(), model._autocast():
+            _, _, observed = world_model_loss(
+                model.policy.world_model,
+                samples.observations,
+                samples.actions,
+                samples.rewards,
+                samples.costs,
+                samples.is_first,
+                samples.is_terminal,
+                free_nats=model.free_nats,
+                kl_scale=model.kl_scale,
+                kl_balance=model.kl_balance,
+                cost_loss=model.cost_loss,
+                cost_pos_weight=model.cost_pos_weight,
+                cost_scale=model.cost_scale,
+            )
+        scale = model.return_scale
+        losses = model.behavior_losses(observed, samples.costs)
+        model.return_scale = scale  # a measurement: the running scale stays as the checkpoint left it
+        barrier_term = losses.barrier_weight * losses.safety_loss
+        return_grad = _flat(
+            th.autograd.grad(losses.policy_loss, actor_parameters, retain_graph=True, allow_unused=True), actor_parameters
+        )
+        barrier_grad = _flat(th.autograd.grad(barrier_term, actor_parameters, allow_unused=True), actor_parameters)
+        return_norm, barrier_norm = float(return_grad.norm()), float(barrier_grad.norm())
+        cosine = float(th.dot(return_grad, barrier_grad) / (return_norm * barrier_norm)) if return_norm * barrier_norm else 0.0
+        rows.append(
+            {
+                "actor_objective": float(losses.metrics["actor_objective"]),
+                "barrier_loss": float(losses.safety_loss.detach()),
+                "barrier_weight": losses.barrier_weight,
+                "return_grad_norm": return_norm,
+                "barrier_grad_norm": barrier_norm,
+                "barrier_over_return": barrier_norm / return_norm if return_norm else float("nan"),
+                "cosine": cosine,
+                "return_spread": return_scale_update(None, losses.returns),
+                "unsafe_fraction": float(losses.metrics["barrier_unsafe_fraction"]),
+            }
+        )
+    return {key: statistics.fmean(row[key] for row in rows) for key in rows[0]}
+
+
+def measure(checkpoints: Sequence[Path], replay_buffer: Path | None, batches: int, seed: int) -> list[dict[str, Any]]:
+    """One entry per checkpoint, in step order (:func:`balance`, with the checkpoint's step count and settings)."""
+    results = []
+    for path in sorted(checkpoints, key=checkpoint_steps):
+        steps = checkpoint_steps(path)
+        model = LatentBarrierAgent.load(path, device="cpu")
+        own_buffer = path.with_name(f"rl_model_replay_buffer_{steps}_steps.pkl")
+        if replay_buffer is None or (own_buffer.exists() and own_buffer.samefile(replay_buffer)):
+            model.load_replay_buffer(own_buffer)  # as it stood: nothing to cut
+        else:
+            model.load_replay_buffer(replay_buffer)
+            buffer_as_of(model.replay_buffer, model.num_timesteps)
+        entry: dict[str, Any] = {
+            "checkpoint": str(path),
+            "num_timesteps": model.num_timesteps,
+            "safety_mode": model.safety_mode,
+            "barrier_coefs": list(model.barrier_coefs),
+            "barrier_scale": model.barrier_scale,
+            "bf16_autocast": model.use_bf16,
+        }
+        entry.update(balance(model, batches, seed))
+        results.append(entry)
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].strip())
+    parser.add_argument("--checkpoints", type=Path, nargs="+", required=True, help="rl_model_<N>_steps.zip files")
+    parser.add_argument(
+        "--replay-buffer", type=Path, help="one replay buffer for every checkpoint (default: each one's own beside it)"
+    )
+    parser.add_argument("--batches", type=int, default=4, help="replayed batches per checkpoint")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the batches drawn")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args(argv)
+    if args.batches < 1:
+        parser.error(f"--batches must be at least 1, got {args.batches}.")
+    th.set_num_threads(args.threads)
+    machine = {"cpu_model": cpu_model(), "torch_threads": th.get_num_threads(), "torch_version": th.__version__}
+    machine["load_average_at_start"] = load_average()
+    result = {
+        "checkpoints": measure(args.checkpoints, args.replay_buffer, args.batches, args.seed),
+        "batches": args.batches,
+        "seed": args.seed,
+        "machine": machine,
+    }
+    report(result, args.json)
+
+
+if __name__ == "__main__":
+    main()
