@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from machine import cpu_model, load_average, report
+from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.behavior import return_scale_update
@@ -133,17 +134,24 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
 
 
 def measure(checkpoints: Sequence[Path], replay_buffer: Path | None, batches: int, seed: int) -> list[dict[str, Any]]:
-    """One entry per checkpoint, in step order (:func:`balance`, with the checkpoint's step count and settings)."""
+    """
+    One entry per checkpoint, in step order (:func:`balance`, with the checkpoint's step count and settings).
+
+    :param replay_buffer: one buffer for every checkpoint, loaded once and cut to each one's steps
+        (:func:`buffer_as_of`); None for each checkpoint's own buffer beside it
+    """
+    shared = load_from_pkl(replay_buffer) if replay_buffer is not None else None
+    shared_positions = shared.positions.copy() if shared is not None else None
     results = []
     for path in sorted(checkpoints, key=checkpoint_steps):
-        steps = checkpoint_steps(path)
         model = LatentBarrierAgent.load(path, device="cpu")
-        own_buffer = path.with_name(f"rl_model_replay_buffer_{steps}_steps.pkl")
-        if replay_buffer is None or (own_buffer.exists() and own_buffer.samefile(replay_buffer)):
-            model.load_replay_buffer(own_buffer)  # as it stood: nothing to cut
+        if shared is None:
+            model.load_replay_buffer(path.with_name(f"rl_model_replay_buffer_{checkpoint_steps(path)}_steps.pkl"))
         else:
-            model.load_replay_buffer(replay_buffer)
-            buffer_as_of(model.replay_buffer, model.num_timesteps)
+            shared.positions[:] = shared_positions
+            shared._update_summary()
+            buffer_as_of(shared, model.num_timesteps)
+            model.replay_buffer = shared
         entry: dict[str, Any] = {
             "checkpoint": str(path),
             "num_timesteps": model.num_timesteps,
