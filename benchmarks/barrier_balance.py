@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import argparse
 import re
+import shlex
 import statistics
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -174,6 +176,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--batches", type=int, default=4, help="replayed batches per checkpoint")
     parser.add_argument("--seed", type=int, default=0, help="seed of the batches drawn")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--task", help="the run's task, recorded (the README groups files by task and label)")
+    parser.add_argument("--label", help="the run's suite label, recorded")
+    parser.add_argument("--run-seed", type=int, help="the run's seed, recorded")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
     if args.batches < 1:
@@ -182,6 +187,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     machine = {"cpu_model": cpu_model(), "torch_threads": th.get_num_threads(), "torch_version": th.__version__}
     machine["load_average_at_start"] = load_average()
     result = {
+        "command": shlex.join(["python", "benchmarks/barrier_balance.py", *(sys.argv[1:] if argv is None else argv)]),
+        "task": args.task,
+        "label": args.label,
+        "run_seed": args.run_seed,
         "checkpoints": measure(args.checkpoints, args.replay_buffer, args.batches, args.seed),
         "batches": args.batches,
         "seed": args.seed,

@@ -498,6 +498,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         ]
         lines += claim_lines(result["runs"])
         lines += cost_stretch_lines(results, result["task"])
+        lines += barrier_balance_lines(results, result["task"])
         lines += [runs_on_line(result["runs"]), ""]
         if result.get("unfinished"):
             count = len(result["unfinished"])
@@ -848,6 +849,51 @@ def cost_stretch_lines(results: Path, task: str) -> list[str]:
         for label, rates in sorted(groups.items()):
             means = [round(statistics.fmean(column), 4) + 0.0 for column in zip(*rates, strict=True)]  # no -0.0000
             lines.append(f"| {label} | {len(rates)} | " + " | ".join(f"{mean:.4f}" for mean in means) + " |")
+        lines.append("")
+    return lines
+
+
+#: ``benchmarks/barrier_balance.py`` columns in the README's balance table, with their headers.
+BALANCE_COLUMNS = (
+    ("actor_objective", "J"),
+    ("barrier_loss", "beta . L_b"),
+    ("return_grad_norm", "actor gradient norm of -J"),
+    ("barrier_grad_norm", "of the barrier term"),
+    ("barrier_over_return", "barrier / return"),
+    ("cosine", "cosine between them"),
+    ("return_spread", "return spread (5-95%)"),
+)
+
+
+def barrier_balance_lines(results: Path, task: str) -> list[str]:
+    """
+    How the actor's loss weighed the return against the barrier along training: per label of the task's
+    ``barrier_balance_<Task>_*.json`` files (``benchmarks/barrier_balance.py``, one per run), a row per checkpoint
+    step with the mean over the runs that measured it.
+    """
+    loaded = [json.loads(path.read_text()) for path in sorted(results.glob(f"barrier_balance_{task}_*.json"))]
+    lines: list[str] = []
+    for label in sorted({result["label"] for result in loaded if result.get("task") == task}):
+        runs = [result for result in loaded if result.get("task") == task and result["label"] == label]
+        by_step: dict[int, list[dict[str, Any]]] = {}
+        for run in runs:
+            for entry in run["checkpoints"]:
+                by_step.setdefault(entry["num_timesteps"], []).append(entry)
+        seeds = ", ".join(str(run["run_seed"]) for run in sorted(runs, key=lambda run: run["run_seed"]))
+        lines += [
+            f"How the actor's loss of the `{label}` runs (seeds {seeds}) weighed the return against the barrier: at "
+            f"each checkpoint, {runs[0]['batches']} replayed batches, imagined as an update does, nothing stepped; the "
+            "norms of the gradients `-J` and the barrier term send into the actor's weights, the mean over runs "
+            f"(`python benchmarks/barrier_balance.py`; the commands: "
+            + "; ".join(f"`{run['command']}`" for run in sorted(runs, key=lambda run: run["run_seed"]))
+            + f"; machine: {', '.join(sorted({run['machine']['cpu_model'] for run in runs}))}).",
+            "",
+            "| steps | runs | " + " | ".join(header for _, header in BALANCE_COLUMNS) + " |",
+            "| ---: | ---: |" + " ---: |" * len(BALANCE_COLUMNS),
+        ]
+        for step, entries in sorted(by_step.items()):
+            means = [statistics.fmean(entry[key] for entry in entries) for key, _ in BALANCE_COLUMNS]
+            lines.append(f"| {step:,} | {len(entries)} | " + " | ".join(f"{mean:.3g}" for mean in means) + " |")
         lines.append("")
     return lines
 

@@ -500,6 +500,38 @@ def test_cost_stretches_split_each_run_s_training_cost_by_steps(tmp_path):
     assert readme_results.cost_stretch_lines(tmp_path, "PointGoal2") == []
 
 
+def test_barrier_balance_rows_average_each_checkpoint_step_over_the_runs_that_measured_it(tmp_path):
+    def entry(step, scale):
+        values = {key: scale for key, _ in readme_results.BALANCE_COLUMNS}
+        return {"num_timesteps": step, **values}
+
+    def run(seed, entries, label="beta10", task="PointGoal1"):
+        return {"command": f"python benchmarks/barrier_balance.py --run-seed {seed}", "task": task, "label": label,
+                "run_seed": seed, "batches": 4, "checkpoints": entries, "machine": {"cpu_model": "CPU X"}}  # fmt: skip
+
+    files = {
+        "barrier_balance_PointGoal1_beta10_seed1.json": run(1, [entry(5000, 1.0), entry(10000, 3.0)]),
+        "barrier_balance_PointGoal1_beta10_seed0.json": run(0, [entry(5000, 2.0)]),
+        "barrier_balance_PointGoal1_other_seed0.json": run(0, [entry(5000, 0.5)], label="other"),
+        "barrier_balance_PointGoal2_beta10_seed0.json": run(0, [entry(5000, 9.0)], task="PointGoal2"),
+    }
+    for name, content in files.items():
+        (tmp_path / name).write_text(json.dumps(content))
+    lines = readme_results.barrier_balance_lines(tmp_path, "PointGoal1")
+    beta10 = lines[: lines.index("", 3)]
+    assert "`beta10` runs (seeds 0, 1)" in beta10[0] and "4 replayed batches" in beta10[0]
+    assert (
+        "`python benchmarks/barrier_balance.py --run-seed 0`; `python benchmarks/barrier_balance.py --run-seed 1`"
+        in (beta10[0])
+    )
+    columns = len(readme_results.BALANCE_COLUMNS)
+    assert beta10[-2:] == ["| 5,000 | 2 | " + " | ".join(["1.5"] * columns) + " |",
+                           "| 10,000 | 1 | " + " | ".join(["3"] * columns) + " |"]  # fmt: skip
+    assert any(line.startswith("How the actor's loss of the `other` runs (seeds 0)") for line in lines)
+    assert not any("9" in line.split("|")[-2] for line in lines if line.startswith("| 5,000"))
+    assert readme_results.barrier_balance_lines(tmp_path, "CarGoal1") == []
+
+
 def test_random_action_cost_rows_give_the_cost_per_env_step_in_the_suite_s_task_order(tmp_path):
     def result(task, cost):
         rows = [
