@@ -151,8 +151,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         and 95th percentiles (DreamerV3's return scale, decay 0.99; logged as ``train/return_scale``). ``J`` grows
         as the reward head and the critic learn while ``L_b`` does not, so a constant ``beta`` weighs the barrier
         less the more the agent has learned; with ``"return"`` the balance holds once the returns spread over more
-        than 1 (while ``S < 1`` it is the paper's loss). Under Adam this is, up to its epsilon and the drift of ``S``
-        between updates, the step of dividing ``J`` by ``max(1, S)``; it departs from eq. ``l_policy``
+        than 1 (while ``S < 1`` it is the paper's loss: on PointGoal1, 100k env steps, ``barrier_coefs`` 10, the
+        spread stayed 0.08-0.82, mean of 3 seeds, ``benchmarks/barrier_balance.py``). Under Adam this is, up to its
+        epsilon and the drift of ``S`` between updates, the step of dividing ``J`` by ``max(1, S)``; it departs from
+        eq. ``l_policy``
     :param safety_threshold: an imagined latent is unsafe where the safety predictor's cost exceeds this (0.5: the
         midpoint of the 0/1 cost; the paper's code used 0.01 on an MSE predictor)
     :param barrier_start_labels: labels of the imagination's start states, the replayed posteriors: ``"real"`` their
