@@ -40,7 +40,6 @@ from stable_baselines3.common.save_util import load_from_pkl
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.behavior import return_scale_update
 from sb3_latent_barrier.buffers import SequenceReplayBuffer
-from sb3_latent_barrier.world_model import world_model_loss
 
 CHECKPOINT_NAME = re.compile(r"rl_model_(\d+)_steps\.zip$")
 
@@ -94,21 +93,7 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
     for _ in range(batches):
         samples = model.replay_buffer.sample(model.batch_size)
         with th.no_grad(), model._autocast():
-            _, _, observed = world_model_loss(
-                model.policy.world_model,
-                samples.observations,
-                samples.actions,
-                samples.rewards,
-                samples.costs,
-                samples.is_first,
-                samples.is_terminal,
-                free_nats=model.free_nats,
-                kl_scale=model.kl_scale,
-                kl_balance=model.kl_balance,
-                cost_loss=model.cost_loss,
-                cost_pos_weight=model.cost_pos_weight,
-                cost_scale=model.cost_scale,
-            )
+            _, _, observed = model.world_model_losses(samples)
         scale = model.return_scale
         losses = model.behavior_losses(observed, samples.costs)
         model.return_scale = scale  # a measurement: the running scale stays as the checkpoint left it

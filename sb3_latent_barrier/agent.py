@@ -727,21 +727,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     def train_step(self, samples: SequenceSamples) -> dict[str, th.Tensor]:
         """One update on one batch: world model, then behaviour; returns every loss term (``train/<key>``)."""
         with th.profiler.record_function("world_model_update"), self._autocast():
-            model_loss, metrics, observed = world_model_loss(
-                self.policy.world_model,
-                samples.observations,
-                samples.actions,
-                samples.rewards,
-                samples.costs,
-                samples.is_first,
-                samples.is_terminal,
-                free_nats=self.free_nats,
-                kl_scale=self.kl_scale,
-                kl_balance=self.kl_balance,
-                cost_loss=self.cost_loss,
-                cost_pos_weight=self.cost_pos_weight,
-                cost_scale=self.cost_scale,
-            )
+            model_loss, metrics, observed = self.world_model_losses(samples)
         with th.profiler.record_function("world_model_backward"):
             metrics["world_model_grad_norm"] = self._optimize(
                 self.policy.world_model_optimizer, model_loss, list(self.policy.world_model.parameters()), metrics
@@ -751,6 +737,28 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         polyak_update(self.policy.critic.parameters(), self.policy.critic_target.parameters(), self.tau)
         polyak_update(self.policy.cost_critic.parameters(), self.policy.cost_critic_target.parameters(), self.tau)
         return metrics
+
+    def world_model_losses(self, samples: SequenceSamples) -> tuple[th.Tensor, dict[str, th.Tensor], ObserveOutput]:
+        """
+        The world-model loss of one replayed batch with this agent's settings
+        (:func:`~sb3_latent_barrier.world_model.world_model_loss`): the loss, its terms and the posteriors the
+        behaviour update imagines from; nothing is stepped.
+        """
+        return world_model_loss(
+            self.policy.world_model,
+            samples.observations,
+            samples.actions,
+            samples.rewards,
+            samples.costs,
+            samples.is_first,
+            samples.is_terminal,
+            free_nats=self.free_nats,
+            kl_scale=self.kl_scale,
+            kl_balance=self.kl_balance,
+            cost_loss=self.cost_loss,
+            cost_pos_weight=self.cost_pos_weight,
+            cost_scale=self.cost_scale,
+        )
 
     def _detach_start(self, values: th.Tensor) -> th.Tensor:
         """``B`` on ``(H + 1, N)`` latents, with the start states' row detached where ``barrier_detach_start``."""
