@@ -40,6 +40,7 @@ from stable_baselines3.common.save_util import load_from_pkl
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.behavior import return_scale_update
 from sb3_latent_barrier.buffers import SequenceReplayBuffer
+from sb3_latent_barrier.diagnostics import compare_gradients
 
 CHECKPOINT_NAME = re.compile(r"rl_model_(\d+)_steps\.zip$")
 
@@ -79,10 +80,6 @@ def buffer_as_of(buffer: SequenceReplayBuffer, num_timesteps: int) -> None:
     buffer._update_summary()
 
 
-def _flat(grads: Sequence[th.Tensor | None], parameters: Sequence[th.Tensor]) -> th.Tensor:
-    return th.cat([(th.zeros_like(p) if g is None else g).float().flatten() for g, p in zip(grads, parameters, strict=True)])
-
-
 def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, float]:
     """The means over ``batches`` replayed batches of the quantities in the module's docstring."""
     np.random.seed(seed)
@@ -97,13 +94,9 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
         scale = model.return_scale
         losses = model.behavior_losses(observed, samples.costs)
         model.return_scale = scale  # a measurement: the running scale stays as the checkpoint left it
-        barrier_term = losses.barrier_weight * losses.safety_loss
-        return_grad = _flat(
-            th.autograd.grad(losses.policy_loss, actor_parameters, retain_graph=True, allow_unused=True), actor_parameters
+        return_norm, barrier_norm, cosine = compare_gradients(
+            losses.policy_loss, losses.barrier_weight * losses.safety_loss, actor_parameters
         )
-        barrier_grad = _flat(th.autograd.grad(barrier_term, actor_parameters, allow_unused=True), actor_parameters)
-        return_norm, barrier_norm = float(return_grad.norm()), float(barrier_grad.norm())
-        cosine = float(th.dot(return_grad, barrier_grad) / (return_norm * barrier_norm)) if return_norm * barrier_norm else 0.0
         rows.append(
             {
                 "actor_objective": float(losses.metrics["actor_objective"]),

@@ -40,6 +40,7 @@ from sb3_latent_barrier.behavior import actor_loss, imagine, lambda_return, traj
 from sb3_latent_barrier.diagnostics import (
     LatentEpisodes,
     collect_latent_episodes,
+    compare_gradients,
     open_loop_cost_predictions,
     open_loop_starts,
     roc_auc,
@@ -103,13 +104,11 @@ def actor_gradients(model: LatentBarrierAgent, episodes: LatentEpisodes) -> dict
         alpha=model.barrier_alpha,
         coefs=model.barrier_coefs,
     )
-    parameters = list(policy.actor.parameters())
-    objective_grad = th.cat([g.flatten() for g in th.autograd.grad(objective, parameters, retain_graph=True)])
-    barrier_grad = th.cat([g.flatten() for g in th.autograd.grad(barrier, parameters, allow_unused=False)])
+    gradients = compare_gradients(objective, barrier, list(policy.actor.parameters()))
     return {
-        "objective_grad_norm": float(objective_grad.norm()),
-        "barrier_grad_norm": float(barrier_grad.norm()),
-        "cosine": float(th.nn.functional.cosine_similarity(objective_grad, barrier_grad, dim=0)),
+        "objective_grad_norm": gradients.first_norm,
+        "barrier_grad_norm": gradients.second_norm,
+        "cosine": gradients.cosine,
         "barrier_decrease_loss": float(terms["barrier_decrease_loss"]),
         "imagined_unsafe_fraction": float(terms["barrier_unsafe_fraction"]),
     }

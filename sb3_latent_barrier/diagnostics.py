@@ -208,6 +208,32 @@ def _imagine_from_posteriors(model: LatentBarrierAgent, episodes: LatentEpisodes
         return imagine(policy.world_model.rssm, policy.actor, start, horizon).features.float()
 
 
+class GradientComparison(NamedTuple):
+    """The gradients two losses send into the same parameters (:func:`compare_gradients`)."""
+
+    first_norm: float
+    second_norm: float
+    #: the cosine between the two gradients, 0 where either is zero
+    cosine: float
+
+
+def compare_gradients(first: th.Tensor, second: th.Tensor, parameters: list[th.Tensor]) -> GradientComparison:
+    """
+    The norms of the gradients of two losses with respect to ``parameters`` and the cosine between them, e.g. of
+    ``-J`` and of the barrier term on the actor's weights (eq. ``l_policy``); a parameter a loss does not reach
+    counts as a zero gradient. ``first``'s graph is kept for ``second``; ``second``'s is freed.
+    """
+    flat = []
+    for loss, keep_graph in ((first, True), (second, False)):
+        grads = th.autograd.grad(loss, parameters, retain_graph=keep_graph, allow_unused=True)
+        flat.append(
+            th.cat([(th.zeros_like(p) if g is None else g).float().flatten() for g, p in zip(grads, parameters, strict=True)])
+        )
+    first_grad, second_grad = flat
+    cosine = th.nn.functional.cosine_similarity(first_grad, second_grad, dim=0)
+    return GradientComparison(float(first_grad.norm()), float(second_grad.norm()), float(cosine))
+
+
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     """Area under the ROC curve (the Mann-Whitney statistic, ties counted half); nan if a class is empty."""
     scores, labels = np.asarray(scores, dtype=np.float64), np.asarray(labels).astype(bool)
