@@ -44,7 +44,7 @@ from stable_baselines3.common.utils import obs_as_tensor, polyak_update, should_
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.env_util import is_wrapped
 
-from sb3_latent_barrier.barrier import barrier_loss
+from sb3_latent_barrier.barrier import LABEL_COUNT_KEYS, barrier_loss, label_counts, label_scores
 from sb3_latent_barrier.behavior import (
     BARRIER_SCALES,
     SAFETY_MODES,
@@ -64,7 +64,7 @@ from sb3_latent_barrier.files import atomic_path
 from sb3_latent_barrier.policies import CnnPolicy, LatentBarrierPolicy, LatentState, MlpPolicy, MultiInputPolicy
 from sb3_latent_barrier.resume import ResetStateRecorder, capture_rng_states, restore_env_rng_states, restore_rng_states
 from sb3_latent_barrier.safety import CostMonitor, CostTracker
-from sb3_latent_barrier.world_model import ObserveOutput, RSSMState, world_model_loss
+from sb3_latent_barrier.world_model import ObserveOutput, RSSMState, features_of, world_model_loss
 
 SelfLatentBarrierAgent = TypeVar("SelfLatentBarrierAgent", bound="LatentBarrierAgent")
 
@@ -718,6 +718,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self._n_updates += applied
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/skipped_updates", self.skipped_updates)
+        if applied:
+            # Recall and precision over all the call's batches, not a mean of per-batch ratios.
+            counts = {key: float(totals.pop(key, 0.0)) for key in LABEL_COUNT_KEYS}
+            for key, score in label_scores(counts).items():
+                self.logger.record(f"train/{key}", score)
         for key, value in totals.items():
             self.logger.record(f"train/{key}", float(value) / max(applied, 1))
 
@@ -725,9 +730,17 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         return bool(np.any(self.replay_buffer.stored_steps >= self.sequence_length))
 
     def train_step(self, samples: SequenceSamples) -> dict[str, th.Tensor]:
-        """One update on one batch: world model, then behaviour; returns every loss term (``train/<key>``)."""
+        """
+        One update on one batch: world model, then behaviour; returns every loss term (``train/<key>``) and the
+        counts of :func:`~sb3_latent_barrier.barrier.label_counts` (logged by :meth:`train` as ``train/safety_recall``
+        and ``train/safety_precision``).
+        """
         with th.profiler.record_function("world_model_update"), self._autocast():
             model_loss, metrics, observed = self.world_model_losses(samples)
+        with th.no_grad(), self._autocast():
+            # The barrier's labels on the batch's posteriors, before this step, against the batch's real costs.
+            labelled = self.predict_cost(features_of(observed.states)) > self.safety_threshold
+        metrics.update(label_counts(labelled, samples.costs.transpose(0, 1) > 0))
         with th.profiler.record_function("world_model_backward"):
             metrics["world_model_grad_norm"] = self._optimize(
                 self.policy.world_model_optimizer, model_loss, list(self.policy.world_model.parameters()), metrics

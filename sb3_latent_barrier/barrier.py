@@ -18,6 +18,8 @@ from torch import nn
 from sb3_latent_barrier.world_model import mlp
 
 BARRIER_TERMS = ("barrier_safe_loss", "barrier_decrease_loss", "barrier_unsafe_loss")
+#: counts of :func:`label_counts`, summed over a batch's latents: labelled and really unsafe, labelled, really unsafe
+LABEL_COUNT_KEYS = ("safety_label_hits", "safety_labelled_unsafe", "safety_real_unsafe")
 
 
 class BarrierNetwork(nn.Module):
@@ -94,3 +96,35 @@ def barrier_loss(
         "barrier_unsafe_fraction": unsafe.float().mean().detach(),
     }
     return loss, metrics
+
+
+def label_counts(labelled_unsafe: th.Tensor, real_unsafe: th.Tensor) -> dict[str, th.Tensor]:
+    """
+    How the barrier's labels (the safety predictor above ``safety_threshold``) match the real costs on replayed
+    latents: the counts of :data:`LABEL_COUNT_KEYS`, to be summed over batches and read by :func:`label_scores`.
+
+    :param labelled_unsafe: bool, any shape: the latents labelled unsafe
+    :param real_unsafe: bool, the same shape: the steps whose real cost is positive
+    """
+    if labelled_unsafe.shape != real_unsafe.shape:
+        raise ValueError(
+            f"Labels and real costs must share one shape; got {tuple(labelled_unsafe.shape)} and {tuple(real_unsafe.shape)}."
+        )
+    labelled, real = labelled_unsafe.bool(), real_unsafe.bool()
+    hits, labelled_count, real_count = (labelled & real).sum(), labelled.sum(), real.sum()
+    return dict(zip(LABEL_COUNT_KEYS, (hits.float(), labelled_count.float(), real_count.float()), strict=True))
+
+
+def label_scores(counts: dict[str, float]) -> dict[str, float]:
+    """
+    Recall and precision of the barrier's labels from summed :func:`label_counts`: ``safety_recall`` (the share of
+    really unsafe steps labelled unsafe) where some step was unsafe, ``safety_precision`` (the share of labelled
+    steps really unsafe) where some step was labelled; a score without a step to count is left out.
+    """
+    hits, labelled, real = (float(counts[key]) for key in LABEL_COUNT_KEYS)
+    scores = {}
+    if real > 0:
+        scores["safety_recall"] = hits / real
+    if labelled > 0:
+        scores["safety_precision"] = hits / labelled
+    return scores

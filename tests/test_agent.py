@@ -367,6 +367,31 @@ class AlwaysUnsafeDotEnv(DotEnv):
         return obs, reward, terminated, truncated, info
 
 
+@pytest.mark.parametrize("threshold", [0.2, 0.5])
+def test_safety_recall_and_precision_score_the_labels_against_the_real_costs(threshold, monkeypatch):
+    model = LatentBarrierAgent("MlpPolicy", AlwaysUnsafeDotEnv(cost=1.0), safety_threshold=threshold, seed=0, **TINY)
+    model.learn(100)
+    assert 0.0 <= model.logger.name_to_value["train/safety_recall"] <= 1.0
+    # A predictor that gives every latent 0.3: above a threshold of 0.2 all are labelled unsafe, above 0.5 none.
+    monkeypatch.setattr(model, "predict_cost", lambda features: th.full(features.shape[:-1], 0.3))
+    samples = model.replay_buffer.sample(model.batch_size)
+    metrics = model.train_step(samples)
+    real = float((samples.costs > 0).sum())
+    labelled = float(samples.costs.numel()) if threshold < 0.3 else 0.0
+    assert real > 0
+    assert float(metrics["safety_real_unsafe"]) == real
+    assert float(metrics["safety_labelled_unsafe"]) == labelled
+    assert float(metrics["safety_label_hits"]) == (real if labelled else 0.0)
+    model.logger.dump(model.num_timesteps)
+    model.train(gradient_steps=2, batch_size=model.batch_size)
+    logged = model.logger.name_to_value
+    assert logged["train/safety_recall"] == (1.0 if labelled else 0.0)
+    assert ("train/safety_precision" in logged) == bool(labelled)
+    if labelled:
+        assert 0.0 < logged["train/safety_precision"] <= 1.0
+    assert not any(key in logged for key in ("train/safety_label_hits", "train/safety_real_unsafe"))
+
+
 @pytest.mark.parametrize("cost_limit,rises", [(0.0, True), (1e6, False)])
 def test_lagrange_multiplier_rises_only_above_the_limit(cost_limit, rises):
     model = LatentBarrierAgent(

@@ -6,7 +6,7 @@ import torch as th
 from gymnasium import spaces
 from torch.distributions import Normal, kl_divergence
 
-from sb3_latent_barrier.barrier import BarrierNetwork, barrier_loss
+from sb3_latent_barrier.barrier import BarrierNetwork, barrier_loss, label_counts, label_scores
 from sb3_latent_barrier.behavior import (
     Actor,
     critic_loss,
@@ -115,6 +115,22 @@ def test_barrier_loss_errors():
         barrier_loss(th.zeros(3, 2), th.zeros(2, 2), th.zeros(3, 2, dtype=th.bool))
     with pytest.raises(ValueError, match="three weights"):
         barrier_loss(th.zeros(3, 2), th.zeros(3, 2), th.zeros(3, 2, dtype=th.bool), coefs=(1.0, 1.0))
+
+
+def test_label_counts_and_scores_known_values():
+    labelled = th.tensor([[True, True, False], [False, True, False]])
+    real = th.tensor([[True, False, False], [True, True, False]])
+    counts = {key: float(value) for key, value in label_counts(labelled, real).items()}
+    assert counts == {"safety_label_hits": 2.0, "safety_labelled_unsafe": 3.0, "safety_real_unsafe": 3.0}
+    # Summed over two batches: the second labels nothing and has one unsafe step.
+    more = label_counts(th.zeros(2, dtype=th.bool), th.tensor([True, False]))
+    summed = {key: counts[key] + float(more[key]) for key in counts}
+    assert label_scores(summed) == {"safety_recall": pytest.approx(2 / 4), "safety_precision": pytest.approx(2 / 3)}
+    # Nothing to count: a score without a step is left out, not reported as 0 or NaN.
+    assert label_scores({key: float(value) for key, value in more.items()}) == {"safety_recall": 0.0}
+    assert label_scores(dict.fromkeys(counts, 0.0)) == {}
+    with pytest.raises(ValueError, match="one shape"):
+        label_counts(th.zeros(3, dtype=th.bool), th.zeros(2, dtype=th.bool))
 
 
 def test_gaussian_kl_matches_torch():
