@@ -375,10 +375,11 @@ def imagined_label_lines(results: Path = RESULTS) -> list[str]:
             own, low = labels[model["safety_threshold"]], labels[0.1]
             lines.append(
                 f"| {name} | {model['real_unsafe_steps']} / {model['steps']} | {model['episode_cost']:.1f} | "
-                f"{ahead[0]['auc']:.3f} / {ahead[5]['auc']:.3f} / {ahead[15]['auc']:.3f} | {_kind_auc_cell(ahead[5])} | "
-                f"{own['label_rate']:.3f} | "
-                f"{ahead[5]['real_unsafe_rate']:.3f} | {own['recall']:.2f} | {own['precision']:.2f} | "
-                f"{low['recall']:.2f} | {low['precision']:.2f} | {_gradient_cells(model.get('actor_gradients'))} |"
+                f"{_score(ahead[0]['auc'])} / {_score(ahead[5]['auc'])} / {_score(ahead[15]['auc'])} | "
+                f"{_kind_auc_cell(ahead[5])} | {own['label_rate']:.3f} | "
+                f"{ahead[5]['real_unsafe_rate']:.3f} | {_score(own['recall'], 2)} | {_score(own['precision'], 2)} | "
+                f"{_score(low['recall'], 2)} | {_score(low['precision'], 2)} | "
+                f"{_gradient_cells(model.get('actor_gradients'))} |"
             )
         lines.append("")
     return lines
