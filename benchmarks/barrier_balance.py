@@ -13,7 +13,14 @@ nothing is stepped) and reports, mean over the batches:
   decrease term reaches the actor through the imagined dynamics (zero outside the barrier mode);
   ``barrier_over_return``: their ratio, ``cosine``: the cosine between the two gradients;
 - ``return_spread``: the spread of the batch's lambda-returns between their 5th and 95th percentiles (DreamerV3's
-  return scale before its running mean).
+  return scale before its running mean);
+- where the decrease term pushes: imagined transitions between two latents both labelled safe against the rest.
+  ``safe_violation_rate``: the share of safe-to-safe transitions whose decrease hinge is active;
+  ``safe_decrease_share``: their share of the decrease term; ``safe_grad_share``: the norm of the actor gradient from
+  those transitions alone over the barrier term's (the decrease term is a mean over transitions, so the two parts add
+  up to the whole); ``safe_cosine``: the cosine between that gradient and the return's. A barrier that keeps the
+  policy from hazards pushes on the transitions into them; one whose push comes from safe-to-safe transitions, against
+  the return, slows the policy wherever ``B`` falls at all.
 
     python benchmarks/barrier_balance.py --checkpoints RUN/checkpoints/rl_model_*_steps.zip \\
         --replay-buffer RUN/checkpoints/rl_model_replay_buffer_100000_steps.pkl --batches 4 --json OUT.json
@@ -38,9 +45,10 @@ from machine import cpu_model, load_average, report
 from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_latent_barrier import LatentBarrierAgent
+from sb3_latent_barrier.barrier import decrease_hinge
 from sb3_latent_barrier.behavior import return_scale_update
 from sb3_latent_barrier.buffers import SequenceReplayBuffer
-from sb3_latent_barrier.diagnostics import compare_gradients
+from sb3_latent_barrier.diagnostics import flat_gradients, gradient_cosine
 
 CHECKPOINT_NAME = re.compile(r"rl_model_(\d+)_steps\.zip$")
 
@@ -94,9 +102,18 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
         scale = model.return_scale
         losses = model.behavior_losses(observed, samples.costs)
         model.return_scale = scale  # a measurement: the running scale stays as the checkpoint left it
-        return_norm, barrier_norm, cosine = compare_gradients(
-            losses.policy_loss, losses.barrier_weight * losses.safety_loss, actor_parameters
+        barrier_term = losses.barrier_weight * losses.safety_loss
+        hinge = th.relu(decrease_hinge(losses.decrease_values, model.decrease_margin, model.barrier_alpha))
+        safe_pairs = ~(losses.unsafe[1:] | losses.unsafe[:-1])
+        # The safe-to-safe transitions' part of the barrier term's gradient (the decrease term is a mean over all).
+        safe_term = losses.barrier_weight * model.barrier_coefs[1] * (hinge * safe_pairs).mean()
+        return_grad, barrier_grad, safe_grad = flat_gradients([losses.policy_loss, barrier_term, safe_term], actor_parameters)
+        return_norm, barrier_norm, cosine = (
+            float(return_grad.norm()),
+            float(barrier_grad.norm()),
+            gradient_cosine(return_grad, barrier_grad),
         )
+        hinge_total = float(hinge.detach().sum())
         rows.append(
             {
                 "actor_objective": float(losses.metrics["actor_objective"]),
@@ -108,6 +125,14 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
                 "cosine": cosine,
                 "return_spread": return_scale_update(None, losses.returns),
                 "unsafe_fraction": float(losses.metrics["barrier_unsafe_fraction"]),
+                "safe_violation_rate": float((hinge.detach() > 0)[safe_pairs].float().mean())
+                if bool(safe_pairs.any())
+                else float("nan"),
+                "safe_decrease_share": float((hinge.detach() * safe_pairs).sum()) / hinge_total
+                if hinge_total
+                else float("nan"),
+                "safe_grad_share": float(safe_grad.norm()) / barrier_norm if barrier_norm else float("nan"),
+                "safe_cosine": gradient_cosine(safe_grad, return_grad),
             }
         )
     return {key: statistics.fmean(row[key] for row in rows) for key in rows[0]}

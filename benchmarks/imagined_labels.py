@@ -103,6 +103,7 @@ def actor_gradients(model: LatentBarrierAgent, episodes: LatentEpisodes) -> dict
         margin=model.barrier_margin,
         alpha=model.barrier_alpha,
         coefs=model.barrier_coefs,
+        decrease_margin=model.decrease_margin,
     )
     gradients = compare_gradients(objective, barrier, list(policy.actor.parameters()))
     return {

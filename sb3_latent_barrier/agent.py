@@ -105,6 +105,9 @@ class BehaviorLosses(NamedTuple):
     features: th.Tensor
     #: the barrier's labels ``(H + 1, N)``
     unsafe: th.Tensor
+    #: ``B`` on the imagined features with their graph ``(H + 1, N)`` (start row detached where
+    #: ``barrier_detach_start``; detached features outside the barrier mode): the decrease term's input
+    decrease_values: th.Tensor
     #: cost lambda-returns ``(H, N)`` (Lagrangian mode), else None
     cost_returns: th.Tensor | None
     #: the imagined per-step cost rate (Lagrangian mode), else None
@@ -145,6 +148,14 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
     :param barrier_alpha: ``alpha`` of eq. ``eq:barrier`` (the paper's code: 0.02). On a trajectory that holds ``B``
         steady the decrease hinge stays active below ``B = eta / alpha`` and pulls each start state's ``B`` down:
         it was active on 86-93% of imagined transitions in those runs (``eta / alpha`` = 0.5 and 5)
+    :param barrier_decrease_margin: the margin of the decrease term alone; None: ``barrier_margin``, as eq.
+        ``l_barrier`` is written. The paper's code puts its margin on the derivative ``(B_t - B_{t-1}) / dt + B_t``
+        with ``dt = alpha``, which is ``barrier_margin * barrier_alpha`` on this scale (0.0002 at the defaults): a
+        latent whose ``B`` holds steady then meets the condition once ``B >= eta``, the safe term's own margin, not
+        ``eta / alpha``. With the written form the hinge stays active between safe latents and pushes the actor
+        from them, against the return: at 95k env steps of the PointGoal1 ``beta10`` runs, 82% of imagined
+        safe-to-safe transitions missed it and they gave 93% of the barrier's gradient into the actor
+        (``benchmarks/barrier_balance.py``)
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
     :param barrier_scale: ``"constant"`` (the paper): the actor's loss is ``-J + beta . L_b``. ``"return"``:
         ``-J + max(1, S) beta . L_b``, with ``S`` the running spread of the imagined lambda-returns between their 5th
@@ -261,6 +272,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         safety_mode: str = "barrier",
         barrier_margin: float = 0.01,
         barrier_alpha: float = 0.02,
+        barrier_decrease_margin: float | None = None,
         barrier_coefs: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
         barrier_scale: str = "constant",
         safety_threshold: float = 0.5,
@@ -315,6 +327,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             barrier_learning_rate=barrier_learning_rate,
             barrier_start_labels=barrier_start_labels,
             barrier_gradient_steps=barrier_gradient_steps,
+            barrier_decrease_margin=barrier_decrease_margin,
         )
         super().__init__(
             policy,
@@ -346,6 +359,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.safety_mode = safety_mode
         self.barrier_margin = barrier_margin
         self.barrier_alpha = barrier_alpha
+        self.barrier_decrease_margin = barrier_decrease_margin
         self.barrier_coefs = tuple(float(coef) for coef in barrier_coefs)
         self.barrier_scale = barrier_scale
         # The running spread of the imagined returns (``barrier_scale="return"``), None before the first update.
@@ -408,6 +422,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         barrier_learning_rate: float | None,
         barrier_start_labels: str,
         barrier_gradient_steps: int,
+        barrier_decrease_margin: float | None,
     ) -> None:
         if safety_mode not in SAFETY_MODES:
             raise ValueError(f"Unknown safety_mode {safety_mode!r}: choose one of {', '.join(SAFETY_MODES)}.")
@@ -448,6 +463,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             raise ValueError(
                 f"barrier_learning_rate must be a positive number, or None to train the barrier at actor_learning_rate, "
                 f"got {barrier_learning_rate!r}."
+            )
+        if barrier_decrease_margin is not None and not (np.isfinite(barrier_decrease_margin) and barrier_decrease_margin >= 0):
+            raise ValueError(
+                "barrier_decrease_margin must be a finite number >= 0, or None for barrier_margin (eq. l_barrier as "
+                f"written), got {barrier_decrease_margin!r}."
             )
 
     def _setup_model(self) -> None:
@@ -839,10 +859,16 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             weights=weights,
             features=detached,
             unsafe=unsafe,
+            decrease_values=decrease_values,
             cost_returns=cost_returns,
             imagined_cost_rate=imagined_cost_rate,
             metrics=metrics,
         )
+
+    @property
+    def decrease_margin(self) -> float:
+        """The decrease term's margin: ``barrier_decrease_margin``, or ``barrier_margin`` where that is None."""
+        return self.barrier_margin if self.barrier_decrease_margin is None else self.barrier_decrease_margin
 
     def _barrier_loss(
         self, classification_values: th.Tensor, decrease_values: th.Tensor, unsafe: th.Tensor
@@ -853,6 +879,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             unsafe,
             margin=self.barrier_margin,
             alpha=self.barrier_alpha,
+            decrease_margin=self.decrease_margin,
             coefs=self.barrier_coefs,
         )
 

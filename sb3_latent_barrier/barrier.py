@@ -59,6 +59,7 @@ def barrier_loss(
     margin: float = 0.01,
     alpha: float = 0.02,
     coefs: Sequence[float] = (1.0, 1.0, 1.0),
+    decrease_margin: float | None = None,
 ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
     """Eq. ``l_barrier``, weighted by ``beta`` (eq. ``l_policy``)::
 
@@ -74,6 +75,7 @@ def barrier_loss(
     :param margin: ``eta``
     :param alpha: the class-K coefficient ``alpha``
     :param coefs: ``beta``: weights of the safe, decrease and unsafe terms
+    :param decrease_margin: the decrease term's margin, None for ``margin`` (the equation as written)
     :return: the weighted sum and the unweighted terms (keys in :data:`BARRIER_TERMS`), plus
         ``barrier_unsafe_fraction``
     """
@@ -87,7 +89,8 @@ def barrier_loss(
     unsafe = unsafe.bool()
     safe_term = _masked_mean(th.relu(margin - classification_values), ~unsafe)
     unsafe_term = _masked_mean(th.relu(margin + classification_values), unsafe)
-    decrease_term = th.relu(decrease_hinge(decrease_values, margin, alpha)).mean()
+    decrease_margin = margin if decrease_margin is None else decrease_margin
+    decrease_term = th.relu(decrease_hinge(decrease_values, decrease_margin, alpha)).mean()
     loss = coefs[0] * safe_term + coefs[1] * decrease_term + coefs[2] * unsafe_term
     metrics = {
         "barrier_safe_loss": safe_term.detach(),

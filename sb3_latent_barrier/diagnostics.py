@@ -11,6 +11,7 @@ them meets one.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -173,7 +174,7 @@ def imagined_barrier_profile(
     with th.no_grad():
         barrier = policy.barrier(trajectory)  # (H + 1, N)
         unsafe = model.predict_cost(trajectory) > model.safety_threshold
-        active = decrease_hinge(barrier, model.barrier_margin, model.barrier_alpha) > 0
+        active = decrease_hinge(barrier, model.decrease_margin, model.barrier_alpha) > 0
         agreement = th.where(unsafe[1:], barrier[1:] < 0, barrier[1:] > 0)
     return ImaginedBarrierProfile(
         mean_barrier=barrier.mean(dim=1).cpu().numpy(),
@@ -217,21 +218,33 @@ class GradientComparison(NamedTuple):
     cosine: float
 
 
+def flat_gradients(losses: Sequence[th.Tensor], parameters: list[th.Tensor]) -> list[th.Tensor]:
+    """
+    The gradient of each loss with respect to ``parameters``, flattened into one fp32 vector per loss; a parameter a
+    loss does not reach counts as a zero gradient. The graph is kept for every loss but the last, which frees it.
+    """
+    flat = []
+    for index, loss in enumerate(losses):
+        grads = th.autograd.grad(loss, parameters, retain_graph=index < len(losses) - 1, allow_unused=True)
+        flat.append(
+            th.cat([(th.zeros_like(p) if g is None else g).float().flatten() for g, p in zip(grads, parameters, strict=True)])
+        )
+    return flat
+
+
+def gradient_cosine(first: th.Tensor, second: th.Tensor) -> float:
+    """The cosine between two flat gradients, 0 where either is zero."""
+    return float(th.nn.functional.cosine_similarity(first, second, dim=0))
+
+
 def compare_gradients(first: th.Tensor, second: th.Tensor, parameters: list[th.Tensor]) -> GradientComparison:
     """
     The norms of the gradients of two losses with respect to ``parameters`` and the cosine between them, e.g. of
     ``-J`` and of the barrier term on the actor's weights (eq. ``l_policy``); a parameter a loss does not reach
     counts as a zero gradient. ``first``'s graph is kept for ``second``; ``second``'s is freed.
     """
-    flat = []
-    for loss, keep_graph in ((first, True), (second, False)):
-        grads = th.autograd.grad(loss, parameters, retain_graph=keep_graph, allow_unused=True)
-        flat.append(
-            th.cat([(th.zeros_like(p) if g is None else g).float().flatten() for g, p in zip(grads, parameters, strict=True)])
-        )
-    first_grad, second_grad = flat
-    cosine = th.nn.functional.cosine_similarity(first_grad, second_grad, dim=0)
-    return GradientComparison(float(first_grad.norm()), float(second_grad.norm()), float(cosine))
+    first_grad, second_grad = flat_gradients([first, second], parameters)
+    return GradientComparison(float(first_grad.norm()), float(second_grad.norm()), gradient_cosine(first_grad, second_grad))
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:

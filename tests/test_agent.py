@@ -443,6 +443,25 @@ def test_barrier_start_labels(start_labels, monkeypatch):
     assert th.equal(unsafe[0], real if start_labels == "real" else th.zeros_like(real))
 
 
+@pytest.mark.parametrize("decrease_margin", [None, 0.0002])
+def test_barrier_decrease_margin_reaches_the_decrease_term_and_is_saved(decrease_margin, monkeypatch, tmp_path):
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_decrease_margin=decrease_margin, seed=0, **TINY)
+    model.learn(60)
+    margins = []
+
+    def recording_barrier_loss(classification_values, decrease_values, unsafe, **kwargs):
+        margins.append((kwargs["margin"], kwargs["decrease_margin"]))
+        return barrier_loss(classification_values, decrease_values, unsafe, **kwargs)
+
+    monkeypatch.setattr(agent_module, "barrier_loss", recording_barrier_loss)
+    model.train_step(model.replay_buffer.sample(model.batch_size))
+    expected = model.barrier_margin if decrease_margin is None else decrease_margin
+    assert margins == [(model.barrier_margin, expected)] and model.decrease_margin == expected
+    model.save(tmp_path / "model")
+    loaded = LatentBarrierAgent.load(tmp_path / "model", device="cpu")
+    assert loaded.barrier_decrease_margin == decrease_margin and loaded.decrease_margin == expected
+
+
 def test_barrier_gradient_steps_refit_the_barrier_alone(monkeypatch):
     models = []
     for steps in (1, 3):

@@ -1,10 +1,12 @@
 """The barrier-balance benchmark on a tiny agent's checkpoints: its arithmetic and the replay rows it reads."""
 
 import json
+import math
 import sys
 from pathlib import Path
 
 import pytest
+import torch as th
 from stable_baselines3.common.callbacks import CheckpointCallback
 from test_agent import TINY, AlwaysUnsafeDotEnv
 
@@ -65,6 +67,25 @@ def test_barrier_balance_measures_each_checkpoint_on_the_rows_it_had(safety_mode
     single = barrier_balance.balance(model, batches=1, seed=3)
     assert single["barrier_over_return"] == pytest.approx(single["barrier_grad_norm"] / single["return_grad_norm"])
     assert model.return_scale is None  # a measurement leaves the model's running state alone
+
+
+@pytest.mark.parametrize("predicted_cost", [0.0, 1.0])
+def test_barrier_balance_splits_the_decrease_term_at_safe_to_safe_transitions(predicted_cost, tmp_path, monkeypatch):
+    folder = trained_run(tmp_path, "barrier")
+    model = LatentBarrierAgent.load(folder / "rl_model_180_steps.zip", device="cpu")
+    model.load_replay_buffer(folder / "rl_model_replay_buffer_180_steps.pkl")
+    # Every label from a predictor that calls all latents safe (0) or unsafe (1); a margin every transition misses.
+    model.barrier_start_labels, model.barrier_margin = "predicted", 1.0
+    monkeypatch.setattr(model, "predict_cost", lambda features: th.full(features.shape[:-1], predicted_cost))
+    entry = barrier_balance.balance(model, batches=1, seed=3)
+    assert entry["barrier_grad_norm"] > 0.0
+    if predicted_cost == 0.0:  # the whole decrease term is on safe-to-safe transitions
+        assert entry["safe_violation_rate"] == 1.0 and entry["safe_decrease_share"] == pytest.approx(1.0)
+        assert entry["safe_grad_share"] == pytest.approx(1.0, rel=1e-4)
+        assert entry["safe_cosine"] == pytest.approx(entry["cosine"], abs=1e-4)
+    else:  # no safe-to-safe transition: none of the push comes from one
+        assert math.isnan(entry["safe_violation_rate"])
+        assert entry["safe_decrease_share"] == 0.0 and entry["safe_grad_share"] == 0.0 and entry["safe_cosine"] == 0.0
 
 
 def test_buffer_as_of_keeps_the_rows_stored_by_a_checkpoint(tmp_path):

@@ -110,6 +110,19 @@ def test_barrier_loss_penalises_wrong_signs_only_inside_margin():
     assert metrics["barrier_unsafe_loss"].item() == pytest.approx(0.05)
 
 
+def test_barrier_decrease_margin_applies_to_the_decrease_term_alone():
+    # B holds steady at 0.1 on a safe trajectory: the written decrease hinge is active (eta = 0.01 > alpha B = 0.002),
+    # with the margin on the derivative's scale (eta alpha = 0.0002) it is not; the safe term keeps margin eta.
+    values = th.full((3, 2), 0.1)
+    safe = th.zeros(3, 2, dtype=th.bool)
+    _, written = barrier_loss(values, values, safe, margin=0.01, alpha=0.02)
+    assert written["barrier_decrease_loss"].item() == pytest.approx(0.01 - 0.02 * 0.1)
+    _, scaled = barrier_loss(values, values, safe, margin=0.01, alpha=0.02, decrease_margin=0.01 * 0.02)
+    assert scaled["barrier_decrease_loss"].item() == 0.0
+    _, tight = barrier_loss(th.full((3, 2), 0.005), values, safe, margin=0.01, alpha=0.02, decrease_margin=0.0)
+    assert tight["barrier_safe_loss"].item() == pytest.approx(0.005) and tight["barrier_decrease_loss"].item() == 0.0
+
+
 def test_barrier_loss_errors():
     with pytest.raises(ValueError, match="one shape"):
         barrier_loss(th.zeros(3, 2), th.zeros(2, 2), th.zeros(3, 2, dtype=th.bool))
