@@ -863,6 +863,9 @@ BALANCE_COLUMNS = (
     ("barrier_over_return", "barrier / return"),
     ("cosine", "cosine between them"),
     ("return_spread", "return spread (5-95%)"),
+    ("safe_violation_rate", "safe-to-safe steps missing the decrease condition"),
+    ("safe_grad_share", "their share of the barrier's gradient"),
+    ("safe_cosine", "its cosine with -J's"),
 )
 
 
@@ -893,8 +896,12 @@ def barrier_balance_lines(results: Path, task: str) -> list[str]:
             "| ---: | ---: |" + " ---: |" * len(BALANCE_COLUMNS),
         ]
         for step, entries in sorted(by_step.items()):
-            means = [statistics.fmean(entry[key] for entry in entries) for key, _ in BALANCE_COLUMNS]
-            lines.append(f"| {step:,} | {len(entries)} | " + " | ".join(f"{mean:.3g}" for mean in means) + " |")
+            # Means over the runs that measured a column (files written before a column was added lack it).
+            cells = []
+            for key, _ in BALANCE_COLUMNS:
+                values = [entry[key] for entry in entries if key in entry and not math.isnan(entry[key])]
+                cells.append(f"{statistics.fmean(values):.3g}" if values else "-")
+            lines.append(f"| {step:,} | {len(entries)} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
 
