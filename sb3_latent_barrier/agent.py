@@ -150,12 +150,13 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         it was active on 86-93% of imagined transitions in those runs (``eta / alpha`` = 0.5 and 5)
     :param barrier_decrease_margin: the margin of the decrease term alone; None: ``barrier_margin``, as eq.
         ``l_barrier`` is written. The paper's code puts its margin on the derivative ``(B_t - B_{t-1}) / dt + B_t``
-        with ``dt = alpha``, which is ``barrier_margin * barrier_alpha`` on this scale (0.0002 at the defaults): a
+        with ``dt = alpha`` (and weighs that hinge 100, i.e. ``100 / dt`` on this scale: ``barrier_coefs[1]`` sets it
+        here), which is ``barrier_margin * barrier_alpha`` on this scale (0.0002 at the defaults): a
         latent whose ``B`` holds steady then meets the condition once ``B >= eta``, the safe term's own margin, not
         ``eta / alpha``. With the written form the hinge stays active between safe latents and pushes the actor
-        from them, against the return: at 95k env steps of the PointGoal1 ``beta10`` runs, 82% of imagined
-        safe-to-safe transitions missed it and they gave 93% of the barrier's gradient into the actor
-        (``benchmarks/barrier_balance.py``)
+        from them, against the return: in the PointGoal1 ``beta10`` runs (5k-95k env steps, means of 3 seeds per
+        checkpoint, ``benchmarks/barrier_balance.py``) 63-90% of imagined safe-to-safe transitions missed it, and
+        those transitions gave 89-100% of the norm of the barrier's gradient into the actor
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
     :param barrier_scale: ``"constant"`` (the paper): the actor's loss is ``-J + beta . L_b``. ``"return"``:
         ``-J + max(1, S) beta . L_b``, with ``S`` the running spread of the imagined lambda-returns between their 5th
