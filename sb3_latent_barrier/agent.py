@@ -156,7 +156,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ``eta / alpha``. With the written form the hinge stays active between safe latents and pushes the actor
         from them, against the return: in the PointGoal1 ``beta10`` runs (5k-95k env steps, means of 3 seeds per
         checkpoint, ``benchmarks/barrier_balance.py``) 63-90% of imagined safe-to-safe transitions missed it, and
-        those transitions gave 89-100% of the norm of the barrier's gradient into the actor
+        those transitions gave 89-100% of the norm of the barrier's gradient into the actor. That push also brakes the
+        policy: at 20k env steps with ``barrier_coefs`` 10 the paper's code's margin (0.0002) paid Cost Regret 0.170
+        (3 seeds) against 0.074 for the written form (5 seeds) and 0.211 for the ``none`` mode
+        (``benchmarks/safety_suite.py``, README results)
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
     :param barrier_scale: ``"constant"`` (the paper): the actor's loss is ``-J + beta . L_b``. ``"return"``:
         ``-J + max(1, S) beta . L_b``, with ``S`` the running spread of the imagined lambda-returns between their 5th
