@@ -971,7 +971,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfLatentBarrierAgent:
-        return super().learn(
+        super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
             log_interval=log_interval,
@@ -979,6 +979,24 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+        self._train_owed_update()
+        return self
+
+    def _train_owed_update(self) -> None:
+        """
+        The update of a rollout that was complete when its checkpoint was taken, where no step was left to collect:
+        a run resumed from a checkpoint on its budget's last step would otherwise end one update short (SB3's loop
+        stops before it). After an uninterrupted ``learn`` the rollout progress is ``(0, 0)`` and nothing is owed.
+        """
+        progress = self._rollout_progress
+        assert isinstance(self.train_freq, TrainFreq)  # _setup_model converts it (SB3's _convert_train_freq)
+        if progress == (0, 0) or should_collect_more_steps(self.train_freq, *progress):
+            return
+        self._rollout_progress = (0, 0)
+        if self.num_timesteps > 0 and self.num_timesteps > self.learning_starts:
+            gradient_steps = self.gradient_steps if self.gradient_steps >= 0 else progress[0] * self.n_envs
+            if gradient_steps > 0:
+                self.train(batch_size=self.batch_size, gradient_steps=gradient_steps)
 
     def _setup_learn(
         self,

@@ -110,6 +110,15 @@ def test_killed_at_a_random_moment(tmp_path, reference):
     assert_same_run(dict(np.load(tmp_path / "final.npz")), reference[25][1])
 
 
+def test_killed_in_the_update_after_the_last_checkpoint(tmp_path, reference):
+    """The checkpoint on the budget's last step is taken before that step's update: the resumed run still owes it."""
+    assert run_worker(tmp_path, "--kill", "update:49") == -signal.SIGKILL  # the 17th update's first optimizer step
+    assert run_worker(tmp_path) == 0
+    resumed = dict(np.load(tmp_path / "final.npz"))
+    assert int(resumed["started_at"]) == TOTAL
+    assert_same_run(resumed, reference[25][1])
+
+
 def test_mid_episode_checkpoint_keeps_data_and_step_count(tmp_path, reference):
     """Checkpoints mid-episode: the rows up to the checkpoint and the step count survive; the episode restarts."""
     assert run_worker(tmp_path, "--episode-steps", "30", "--kill", "collection:120") == -signal.SIGKILL
