@@ -986,12 +986,15 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         """
         The update of a rollout that was complete when its checkpoint was taken, where no step was left to collect:
         a run resumed from a checkpoint on its budget's last step would otherwise end one update short (SB3's loop
-        stops before it). After an uninterrupted ``learn`` the rollout progress is ``(0, 0)`` and nothing is owed.
+        stops before it). After an uninterrupted ``learn`` the rollout progress is ``(0, 0)`` and nothing is owed; after a
+        callback stopped training early, nothing is trained here.
         """
         progress = self._rollout_progress
         assert isinstance(self.train_freq, TrainFreq)  # _setup_model converts it (SB3's _convert_train_freq)
         if progress == (0, 0) or should_collect_more_steps(self.train_freq, *progress):
             return
+        if self.num_timesteps < self._total_timesteps:
+            return  # a callback stopped training before the budget: SB3 does not update then either
         self._rollout_progress = (0, 0)
         if self.num_timesteps > 0 and self.num_timesteps > self.learning_starts:
             gradient_steps = self.gradient_steps if self.gradient_steps >= 0 else progress[0] * self.n_envs
