@@ -113,7 +113,8 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
             float(barrier_grad.norm()),
             gradient_cosine(return_grad, barrier_grad),
         )
-        hinge_total = float(hinge.detach().sum())
+        violations = hinge.detach()
+        hinge_total = float(violations.sum())
         rows.append(
             {
                 "actor_objective": float(losses.metrics["actor_objective"]),
@@ -125,12 +126,10 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
                 "cosine": cosine,
                 "return_spread": return_scale_update(None, losses.returns),
                 "unsafe_fraction": float(losses.metrics["barrier_unsafe_fraction"]),
-                "safe_violation_rate": float((hinge.detach() > 0)[safe_pairs].float().mean())
+                "safe_violation_rate": float((violations > 0)[safe_pairs].float().mean())
                 if bool(safe_pairs.any())
                 else float("nan"),
-                "safe_decrease_share": float((hinge.detach() * safe_pairs).sum()) / hinge_total
-                if hinge_total
-                else float("nan"),
+                "safe_decrease_share": float((violations * safe_pairs).sum()) / hinge_total if hinge_total else float("nan"),
                 "safe_grad_share": float(safe_grad.norm()) / barrier_norm if barrier_norm else float("nan"),
                 "safe_cosine": gradient_cosine(safe_grad, return_grad),
             }

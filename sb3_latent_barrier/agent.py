@@ -991,7 +991,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         """
         progress = self._rollout_progress
         assert isinstance(self.train_freq, TrainFreq)  # _setup_model converts it (SB3's _convert_train_freq)
-        if progress == (0, 0) or should_collect_more_steps(self.train_freq, *progress):
+        if should_collect_more_steps(self.train_freq, *progress):  # also where nothing was collected: (0, 0)
             return
         if self.num_timesteps < self._total_timesteps:
             return  # a callback stopped training before the budget: SB3 does not update then either
