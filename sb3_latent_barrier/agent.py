@@ -160,7 +160,14 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         policy: at 20k env steps with ``barrier_coefs`` 10 the paper's code's margin (0.0002) paid Cost Regret 0.170
         (3 seeds) against 0.074 for the written form (5 seeds) and 0.211 for the ``none`` mode
         (``benchmarks/safety_suite.py``, README results)
-    :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1)
+    :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1, its
+        decrease hinge on its own scale). The decrease term trains ``B`` as well as the actor, so weighted far above
+        the other two it flattens ``B`` instead of steering the policy: with the paper's code's weights on this scale
+        (1, 5000, 1, ``barrier_decrease_margin`` 0.0002) on PointGoal1, ``train/barrier_unsafe_loss`` was 0.18-0.28
+        from 8k to 12k env steps in all 3 seeds (``B`` about 0.2 above zero on latents labelled unsafe) while the
+        decrease and safe terms were about 0, though the labels scored recall 0.05-0.82 and precision 0.46-0.94
+        (``benchmarks/safety_suite.py --tag code-scale``, stopped at 12k). Scaling all three together leaves the
+        barrier's own Adam steps as they were (up to the gradient clip) and raises only the actor's share
     :param barrier_scale: ``"constant"`` (the paper): the actor's loss is ``-J + beta . L_b``. ``"return"``:
         ``-J + max(1, S) beta . L_b``, with ``S`` the running spread of the imagined lambda-returns between their 5th
         and 95th percentiles (DreamerV3's return scale, decay 0.99; logged as ``train/return_scale``). ``J`` grows
