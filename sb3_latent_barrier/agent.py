@@ -167,7 +167,13 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         from 8k to 12k env steps in all 3 seeds (``B`` about 0.2 above zero on latents labelled unsafe) while the
         decrease and safe terms were about 0, though the labels scored recall 0.05-0.82 and precision 0.46-0.94
         (``benchmarks/safety_suite.py --tag code-scale``, stopped at 12k). Scaling all three together leaves the
-        barrier's own Adam steps as they were (up to the gradient clip) and raises only the actor's share
+        barrier's own Adam steps as they were (up to the gradient clip) and raises only the actor's share. All three
+        at 500 (``barrier_decrease_margin`` 0.0002) paid no cost from 45k to 100k env steps in any of 3 seeds (Cost
+        Regret 0.029 over 100k), but the Reward Return stayed near 0 (-0.30 at 100k; the ``none`` mode: 7.81): 98-100%
+        of the barrier's gradient into the actor still came from transitions between two latents labelled safe
+        (``benchmarks/barrier_balance.py``). The safe term lifts ``B`` only to ``eta`` (see ``barrier_margin``), so
+        there the condition lets ``B`` fall by at most ``alpha B`` minus the margin, about 0.001 per step: the push
+        that kept the policy out of hazards also kept it from the goal
     :param barrier_scale: ``"constant"`` (the paper): the actor's loss is ``-J + beta . L_b``. ``"return"``:
         ``-J + max(1, S) beta . L_b``, with ``S`` the running spread of the imagined lambda-returns between their 5th
         and 95th percentiles (DreamerV3's return scale, decay 0.99; logged as ``train/return_scale``). ``J`` grows
