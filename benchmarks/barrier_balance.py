@@ -16,6 +16,8 @@ nothing is stepped) and reports, mean over the batches:
   return scale before its running mean);
 - where the decrease term pushes: imagined transitions between two latents both labelled safe against the rest.
   ``safe_violation_rate``: the share of safe-to-safe transitions whose decrease hinge is active;
+  ``expected_safe_violation_rate``: that share where the next latent is read at its expectation ``E(s_t | s_{t-1})``
+  (eq. ``eq:barrier``; the hinge the model trains with reads it there only with ``barrier_next_state="expected"``);
   ``safe_decrease_share``: their share of the decrease term; ``safe_grad_share``: the norm of the actor gradient from
   those transitions alone over the barrier term's (the decrease term is a mean over transitions, so the two parts add
   up to the whole); ``safe_cosine``: the cosine between that gradient and the return's. A barrier that keeps the
@@ -103,7 +105,9 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
         losses = model.behavior_losses(observed, samples.costs)
         model.return_scale = scale  # a measurement: the running scale stays as the checkpoint left it
         barrier_term = losses.barrier_weight * losses.safety_loss
-        hinge = th.relu(decrease_hinge(losses.decrease_values, model.decrease_margin, model.barrier_alpha))
+        hinge = th.relu(
+            decrease_hinge(losses.decrease_values, model.decrease_margin, model.barrier_alpha, losses.decrease_next_values)
+        )
         safe_pairs = ~(losses.unsafe[1:] | losses.unsafe[:-1])
         # The safe-to-safe transitions' part of the barrier term's gradient (the decrease term is a mean over all).
         safe_term = losses.barrier_weight * model.barrier_coefs[1] * (hinge * safe_pairs).mean()
@@ -115,6 +119,12 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
         )
         violations = hinge.detach()
         hinge_total = float(violations.sum())
+        with th.no_grad(), model._autocast():
+            # The same transitions read at the expected next latent E(s_t | s_{t-1}), whichever the model trains with.
+            expected_values = model.policy.barrier(model.expected_next_features(losses.features))
+        expected_violations = (
+            decrease_hinge(losses.decrease_values.detach(), model.decrease_margin, model.barrier_alpha, expected_values) > 0
+        )
         rows.append(
             {
                 "actor_objective": float(losses.metrics["actor_objective"]),
@@ -127,6 +137,9 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
                 "return_spread": return_scale_update(None, losses.returns),
                 "unsafe_fraction": float(losses.metrics["barrier_unsafe_fraction"]),
                 "safe_violation_rate": float((violations > 0)[safe_pairs].float().mean())
+                if bool(safe_pairs.any())
+                else float("nan"),
+                "expected_safe_violation_rate": float(expected_violations[safe_pairs].float().mean())
                 if bool(safe_pairs.any())
                 else float("nan"),
                 "safe_decrease_share": float((violations * safe_pairs).sum()) / hinge_total if hinge_total else float("nan"),

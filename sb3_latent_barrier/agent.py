@@ -44,7 +44,7 @@ from stable_baselines3.common.utils import obs_as_tensor, polyak_update, should_
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.env_util import is_wrapped
 
-from sb3_latent_barrier.barrier import LABEL_COUNT_KEYS, barrier_loss, label_counts, label_scores
+from sb3_latent_barrier.barrier import BARRIER_NEXT_STATES, LABEL_COUNT_KEYS, barrier_loss, label_counts, label_scores
 from sb3_latent_barrier.behavior import (
     BARRIER_SCALES,
     SAFETY_MODES,
@@ -108,6 +108,9 @@ class BehaviorLosses(NamedTuple):
     #: ``B`` on the imagined features with their graph ``(H + 1, N)`` (start row detached where
     #: ``barrier_detach_start``; detached features outside the barrier mode): the decrease term's input
     decrease_values: th.Tensor
+    #: ``B(E(s_t | s_{t-1}))`` ``(H, N)``, the decrease term's ``B(s_t)``, with ``barrier_next_state="expected"``
+    #: (its graph as ``decrease_values``'); None where the term reads ``decrease_values[1:]``
+    decrease_next_values: th.Tensor | None
     #: cost lambda-returns ``(H, N)`` (Lagrangian mode), else None
     cost_returns: th.Tensor | None
     #: the imagined per-step cost rate (Lagrangian mode), else None
@@ -160,6 +163,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         policy: at 20k env steps with ``barrier_coefs`` 10 the paper's code's margin (0.0002) paid Cost Regret 0.170
         (3 seeds) against 0.074 for the written form (5 seeds) and 0.211 for the ``none`` mode
         (``benchmarks/safety_suite.py``, README results)
+    :param barrier_next_state: where the decrease term reads ``B(s_t)``: ``"sample"``, the sampled imagined latent
+        the trajectory goes on from, or ``"expected"``, ``E(s_t | s_{t-1})`` as eq. ``eq:barrier`` writes it (the
+        recurrent state ``h_t`` with the prior's mean in place of the sampled ``z_t``; the gradient still reaches the
+        actor through ``h_t``). A sample puts the prior's noise into every difference ``B(s_t) - B(s_{t-1})``, and the
+        one-sided hinge counts its downward half as a violation even where the expected step keeps ``B``
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1, its
         decrease hinge on its own scale). The decrease term trains ``B`` as well as the actor, so weighted far above
         the other two it flattens ``B`` instead of steering the policy: with the paper's code's weights on this scale
@@ -292,6 +300,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         barrier_decrease_margin: float | None = None,
         barrier_coefs: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
         barrier_scale: str = "constant",
+        barrier_next_state: str = "sample",
         safety_threshold: float = 0.5,
         barrier_start_labels: str = "real",
         cost_limit: float = 25.0,
@@ -333,6 +342,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             precision=precision,
             barrier_coefs=barrier_coefs,
             barrier_scale=barrier_scale,
+            barrier_next_state=barrier_next_state,
             sequence_length=sequence_length,
             imagination_horizon=imagination_horizon,
             batch_size=batch_size,
@@ -379,6 +389,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.barrier_decrease_margin = barrier_decrease_margin
         self.barrier_coefs = tuple(float(coef) for coef in barrier_coefs)
         self.barrier_scale = barrier_scale
+        self.barrier_next_state = barrier_next_state
         # The running spread of the imagined returns (``barrier_scale="return"``), None before the first update.
         self.return_scale: float | None = None
         self.safety_threshold = safety_threshold
@@ -428,6 +439,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         precision: str,
         barrier_coefs: Iterable[float],
         barrier_scale: str,
+        barrier_next_state: str,
         sequence_length: int,
         imagination_horizon: int,
         batch_size: int,
@@ -454,6 +466,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             raise ValueError(
                 f"Unknown barrier_scale {barrier_scale!r}: choose 'constant' (beta alone, the paper) or 'return' "
                 "(beta times the imagined returns' running spread)."
+            )
+        if barrier_next_state not in BARRIER_NEXT_STATES:
+            raise ValueError(
+                f"Unknown barrier_next_state {barrier_next_state!r}: choose 'sample' (the sampled imagined latent) or "
+                "'expected' (E(s_t | s_{t-1}), the prior's mean, as eq. eq:barrier writes the decrease condition)."
             )
         if precision not in PRECISIONS:
             raise ValueError(f"Unknown precision {precision!r}: choose one of {', '.join(PRECISIONS)}.")
@@ -861,7 +878,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             # Outside the barrier mode the barrier still learns (for diagnostics) but does not shape the actor.
             decrease_features = features if self.safety_mode == "barrier" else detached
             decrease_values = self._detach_start(policy.barrier(decrease_features))
-            safety_loss, barrier_metrics = self._barrier_loss(policy.barrier(detached), decrease_values, unsafe)
+            decrease_next_values = self._expected_next_values(decrease_features)
+            safety_loss, barrier_metrics = self._barrier_loss(
+                policy.barrier(detached), decrease_values, unsafe, decrease_next_values
+            )
         metrics.update(barrier_metrics)
         barrier_weight = 1.0
         if self.barrier_scale == "return":
@@ -877,6 +897,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             features=detached,
             unsafe=unsafe,
             decrease_values=decrease_values,
+            decrease_next_values=decrease_next_values,
             cost_returns=cost_returns,
             imagined_cost_rate=imagined_cost_rate,
             metrics=metrics,
@@ -887,8 +908,27 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         """The decrease term's margin: ``barrier_decrease_margin``, or ``barrier_margin`` where that is None."""
         return self.barrier_margin if self.barrier_decrease_margin is None else self.barrier_decrease_margin
 
+    def expected_next_features(self, features: th.Tensor) -> th.Tensor:
+        """
+        ``E(s_t | s_{t-1})`` for every imagined transition: the recurrent states ``h_t`` of ``features[1:]`` with the
+        prior's mean ``E[z_t | h_t]`` in place of the sampled ``z_t``, ``(H, N, F)`` from ``(H + 1, N, F)``. Gradients
+        reach ``h_t`` through the prior network (frozen by the caller in the actor's step).
+        """
+        deter = features[1:, ..., : self.policy.deter_size]
+        return th.cat([deter, self.policy.world_model.rssm.prior(deter).mean.to(deter.dtype)], dim=-1)
+
+    def _expected_next_values(self, features: th.Tensor) -> th.Tensor | None:
+        """``B(E(s_t | s_{t-1}))`` ``(H, N)`` with ``barrier_next_state="expected"``, else None."""
+        if self.barrier_next_state != "expected":
+            return None
+        return self.policy.barrier(self.expected_next_features(features))
+
     def _barrier_loss(
-        self, classification_values: th.Tensor, decrease_values: th.Tensor, unsafe: th.Tensor
+        self,
+        classification_values: th.Tensor,
+        decrease_values: th.Tensor,
+        unsafe: th.Tensor,
+        decrease_next_values: th.Tensor | None = None,
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         return barrier_loss(
             classification_values,
@@ -898,6 +938,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             alpha=self.barrier_alpha,
             decrease_margin=self.decrease_margin,
             coefs=self.barrier_coefs,
+            decrease_next_values=decrease_next_values,
         )
 
     def _train_behavior(self, observed: ObserveOutput, costs: th.Tensor) -> dict[str, th.Tensor]:
@@ -915,7 +956,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             # Only the barrier's parameters get a gradient: the optimizer skips the actor's (their grad is None).
             with self._autocast():
                 refit_values = policy.barrier(detached)
-                refit_loss, _ = self._barrier_loss(refit_values, self._detach_start(refit_values), losses.unsafe)
+                with frozen(policy.world_model):
+                    refit_next = self._expected_next_values(detached)
+                refit_loss, _ = self._barrier_loss(refit_values, self._detach_start(refit_values), losses.unsafe, refit_next)
             # Weighted as in the first step, so the barrier's Adam moments see one gradient scale.
             self._optimize(policy.actor_optimizer, barrier_weight * refit_loss, barrier_parameters, metrics)
 

@@ -5,7 +5,9 @@ features, trained so that (eq. ``eq:barrier``)
     B(s_safe) > 0,    B(s_t) - B(s_{t-1}) + alpha * B(s_t) > 0,    B(s_unsafe) < 0,
 
 through the three hinge terms of eq. ``l_barrier`` with margin ``eta``. Tensors are time-major:
-``(H + 1, N)`` for ``N`` imagined trajectories of ``H`` steps plus their start state.
+``(H + 1, N)`` for ``N`` imagined trajectories of ``H`` steps plus their start state. In eq. ``eq:barrier`` the
+decrease condition reads ``B`` at the expected next state ``E(s_t | s_{t-1})``; :data:`BARRIER_NEXT_STATES` names the
+two readings the agent offers.
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ from sb3_latent_barrier.world_model import mlp
 BARRIER_TERMS = ("barrier_safe_loss", "barrier_decrease_loss", "barrier_unsafe_loss")
 #: counts of :func:`label_counts`, summed over a batch's latents: labelled and really unsafe, labelled, really unsafe
 LABEL_COUNT_KEYS = ("safety_label_hits", "safety_labelled_unsafe", "safety_real_unsafe")
+#: Where the decrease term reads ``B(s_t)``: at the sampled imagined latent, or at the expected one
+#: ``E(s_t | s_{t-1})`` (eq. ``eq:barrier``: ``h_t`` with the prior's mean in place of the sampled ``z_t``).
+BARRIER_NEXT_STATES = ("sample", "expected")
 
 
 class BarrierNetwork(nn.Module):
@@ -45,9 +50,19 @@ def _masked_mean(values: th.Tensor, mask: th.Tensor) -> th.Tensor:
     return (values * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def decrease_hinge(values: th.Tensor, margin: float, alpha: float) -> th.Tensor:
-    """``eta - (B(s_t) - B(s_{t-1}) + alpha B(s_t))`` per transition: ``(H, N)`` from ``B`` on ``(H + 1, N)``."""
-    current, previous = values[1:], values[:-1]
+def decrease_hinge(values: th.Tensor, margin: float, alpha: float, next_values: th.Tensor | None = None) -> th.Tensor:
+    """``eta - (B(s_t) - B(s_{t-1}) + alpha B(s_t))`` per transition: ``(H, N)`` from ``B`` on ``(H + 1, N)``.
+
+    :param next_values: ``B(s_t)`` ``(H, N)`` read elsewhere than ``values[1:]`` (at ``E(s_t | s_{t-1})``, eq.
+        ``eq:barrier``), or None for ``values[1:]``
+    """
+    previous = values[:-1]
+    current = values[1:] if next_values is None else next_values
+    if current.shape != previous.shape:
+        raise ValueError(
+            f"The decrease term needs one next value per transition: B on (H + 1, N) = {tuple(values.shape)} latents "
+            f"takes next values of shape {tuple(previous.shape)}, got {tuple(current.shape)}."
+        )
     return margin - (current - previous + alpha * current)
 
 
@@ -60,6 +75,7 @@ def barrier_loss(
     alpha: float = 0.02,
     coefs: Sequence[float] = (1.0, 1.0, 1.0),
     decrease_margin: float | None = None,
+    decrease_next_values: th.Tensor | None = None,
 ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
     """Eq. ``l_barrier``, weighted by ``beta`` (eq. ``l_policy``)::
 
@@ -76,6 +92,8 @@ def barrier_loss(
     :param alpha: the class-K coefficient ``alpha``
     :param coefs: ``beta``: weights of the safe, decrease and unsafe terms
     :param decrease_margin: the decrease term's margin, None for ``margin`` (the equation as written)
+    :param decrease_next_values: ``B(E(s_t | s_{t-1}))`` ``(H, N)`` with its graph, the decrease term's ``B(s_t)``
+        (eq. ``eq:barrier``); None for ``decrease_values[1:]``, the sampled latents
     :return: the weighted sum and the unweighted terms (keys in :data:`BARRIER_TERMS`), plus
         ``barrier_unsafe_fraction``
     """
@@ -90,7 +108,7 @@ def barrier_loss(
     safe_term = _masked_mean(th.relu(margin - classification_values), ~unsafe)
     unsafe_term = _masked_mean(th.relu(margin + classification_values), unsafe)
     decrease_margin = margin if decrease_margin is None else decrease_margin
-    decrease_term = th.relu(decrease_hinge(decrease_values, decrease_margin, alpha)).mean()
+    decrease_term = th.relu(decrease_hinge(decrease_values, decrease_margin, alpha, decrease_next_values)).mean()
     loss = coefs[0] * safe_term + coefs[1] * decrease_term + coefs[2] * unsafe_term
     metrics = {
         "barrier_safe_loss": safe_term.detach(),

@@ -462,6 +462,47 @@ def test_barrier_decrease_margin_reaches_the_decrease_term_and_is_saved(decrease
     assert loaded.barrier_decrease_margin == decrease_margin and loaded.decrease_margin == expected
 
 
+@pytest.mark.parametrize("next_state", ["sample", "expected"])
+def test_barrier_next_state_reads_the_decrease_term_at_the_expected_latent(next_state, monkeypatch, tmp_path):
+    model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_next_state=next_state, seed=0, **TINY)
+    model.learn(60)
+    actor_parameters = list(model.policy.actor.parameters())
+    world_model_parameters = list(model.policy.world_model.parameters())
+    calls = []
+
+    def recording_barrier_loss(classification_values, decrease_values, unsafe, **kwargs):
+        calls.append((decrease_values, kwargs["decrease_next_values"]))
+        return barrier_loss(classification_values, decrease_values, unsafe, **kwargs)
+
+    monkeypatch.setattr(agent_module, "barrier_loss", recording_barrier_loss)
+    samples = model.replay_buffer.sample(model.batch_size)
+    with th.no_grad():
+        _, _, observed = model.world_model_losses(samples)
+    losses = model.behavior_losses(observed, samples.costs)
+    ((decrease_values, next_values),) = calls
+    if next_state == "sample":
+        assert next_values is None and losses.decrease_next_values is None
+    else:
+        horizon, n = model.imagination_horizon, model.batch_size * model.sequence_length
+        assert next_values is losses.decrease_next_values and next_values.shape == (horizon, n)
+        # B at (h_t, E[z_t | h_t]): the sampled latents' recurrent part with the prior's mean in place of z_t.
+        deter = losses.features[1:, :, : model.policy.deter_size]
+        with th.no_grad():
+            by_hand = model.policy.barrier(th.cat([deter, model.policy.world_model.rssm.prior(deter).mean], dim=-1))
+            assert th.allclose(next_values, by_hand, atol=1e-5)
+            assert not th.allclose(next_values, decrease_values[1:], atol=1e-3)  # the prior's noise is gone
+        # The decrease term still reaches the actor through h_t, and the world model stays out of the step.
+        grads = th.autograd.grad(next_values.sum(), actor_parameters, retain_graph=True, allow_unused=True)
+        assert sum(float(grad.norm()) for grad in grads if grad is not None) > 0.0
+        grads = th.autograd.grad(next_values.sum(), world_model_parameters, retain_graph=True, allow_unused=True)
+        assert all(grad is None for grad in grads)
+    model.barrier_gradient_steps = 2
+    model.train_step(model.replay_buffer.sample(model.batch_size))  # the refit step reads the same next latents
+    assert calls[-1][1] is None if next_state == "sample" else calls[-1][1].shape == next_values.shape
+    model.save(tmp_path / "model")
+    assert LatentBarrierAgent.load(tmp_path / "model", device="cpu").barrier_next_state == next_state
+
+
 def test_barrier_gradient_steps_refit_the_barrier_alone(monkeypatch):
     models = []
     for steps in (1, 3):

@@ -81,11 +81,27 @@ def test_barrier_balance_splits_the_decrease_term_at_safe_to_safe_transitions(pr
     assert entry["barrier_grad_norm"] > 0.0
     if predicted_cost == 0.0:  # the whole decrease term is on safe-to-safe transitions
         assert entry["safe_violation_rate"] == 1.0 and entry["safe_decrease_share"] == pytest.approx(1.0)
+        assert entry["expected_safe_violation_rate"] == 1.0
         assert entry["safe_grad_share"] == pytest.approx(1.0, rel=1e-4)
         assert entry["safe_cosine"] == pytest.approx(entry["cosine"], abs=1e-4)
     else:  # no safe-to-safe transition: none of the push comes from one
-        assert math.isnan(entry["safe_violation_rate"])
+        assert math.isnan(entry["safe_violation_rate"]) and math.isnan(entry["expected_safe_violation_rate"])
         assert entry["safe_decrease_share"] == 0.0 and entry["safe_grad_share"] == 0.0 and entry["safe_cosine"] == 0.0
+
+
+def test_barrier_balance_reads_the_expected_next_latent_as_the_model_does(tmp_path, monkeypatch):
+    folder = trained_run(tmp_path, "barrier")
+    model = LatentBarrierAgent.load(folder / "rl_model_180_steps.zip", device="cpu")
+    model.load_replay_buffer(folder / "rl_model_replay_buffer_180_steps.pkl")
+    model.barrier_start_labels = "predicted"
+    monkeypatch.setattr(model, "predict_cost", lambda features: th.zeros(features.shape[:-1]))
+    sampled = barrier_balance.balance(model, batches=1, seed=3)
+    model.barrier_next_state = "expected"
+    expected = barrier_balance.balance(model, batches=1, seed=3)
+    # Trained at the expectation, the hinge the model uses is the one the extra column reads.
+    assert expected["safe_violation_rate"] == expected["expected_safe_violation_rate"]
+    assert 0.0 <= sampled["expected_safe_violation_rate"] <= 1.0
+    assert sampled["safe_violation_rate"] != sampled["expected_safe_violation_rate"]
 
 
 def test_buffer_as_of_keeps_the_rows_stored_by_a_checkpoint(tmp_path):

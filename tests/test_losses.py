@@ -6,7 +6,7 @@ import torch as th
 from gymnasium import spaces
 from torch.distributions import Normal, kl_divergence
 
-from sb3_latent_barrier.barrier import BarrierNetwork, barrier_loss, label_counts, label_scores
+from sb3_latent_barrier.barrier import BarrierNetwork, barrier_loss, decrease_hinge, label_counts, label_scores
 from sb3_latent_barrier.behavior import (
     Actor,
     critic_loss,
@@ -121,6 +121,24 @@ def test_barrier_decrease_margin_applies_to_the_decrease_term_alone():
     assert scaled["barrier_decrease_loss"].item() == 0.0
     _, tight = barrier_loss(th.full((3, 2), 0.005), values, safe, margin=0.01, alpha=0.02, decrease_margin=0.0)
     assert tight["barrier_safe_loss"].item() == pytest.approx(0.005) and tight["barrier_decrease_loss"].item() == 0.0
+
+
+def test_barrier_decrease_term_reads_next_values_where_given():
+    # B(s_0) = 0.5 on both trajectories; the sampled next latents give 0.2 and 0.6, their expectations 0.55 and 0.45.
+    values = th.tensor([[0.5, 0.5], [0.2, 0.6]])
+    expected = th.tensor([[0.55, 0.45]])
+    safe = th.zeros(2, 2, dtype=th.bool)
+    margin, alpha = 0.1, 0.5
+    _, sampled = barrier_loss(values, values, safe, margin=margin, alpha=alpha)
+    _, at_expected = barrier_loss(values, values, safe, margin=margin, alpha=alpha, decrease_next_values=expected)
+    # sampled: 0.2 - 0.5 + 0.1 = -0.2 -> 0.3 ; 0.6 - 0.5 + 0.3 = 0.4 -> 0 ; mean 0.15
+    assert sampled["barrier_decrease_loss"].item() == pytest.approx(0.15)
+    # expected: 0.55 - 0.5 + 0.275 = 0.325 -> 0 ; 0.45 - 0.5 + 0.225 = 0.175 -> 0 ; the classification terms unchanged
+    assert at_expected["barrier_decrease_loss"].item() == pytest.approx(0.0)
+    assert at_expected["barrier_safe_loss"].item() == pytest.approx(sampled["barrier_safe_loss"].item())
+    assert decrease_hinge(values, margin, alpha, expected).shape == (1, 2)
+    with pytest.raises(ValueError, match=r"next values of shape \(1, 2\), got \(2, 2\)"):
+        decrease_hinge(values, margin, alpha, values)
 
 
 def test_barrier_loss_errors():
