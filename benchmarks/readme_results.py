@@ -866,6 +866,7 @@ BALANCE_COLUMNS = (
     ("safe_violation_rate", "safe-to-safe steps missing the decrease condition"),
     ("safe_grad_share", "their share of the barrier's gradient"),
     ("safe_cosine", "its cosine with -J's"),
+    ("expected_safe_violation_rate", "safe-to-safe steps missing it at the expected next latent"),
 )
 
 

@@ -532,14 +532,15 @@ def test_barrier_balance_rows_average_each_checkpoint_step_over_the_runs_that_me
     assert readme_results.barrier_balance_lines(tmp_path, "CarGoal1") == []
     # A file written before the safe-to-safe columns: they average over the runs that have them, or show a dash.
     older = entry(5000, 4.0)
-    for key in ("safe_violation_rate", "safe_grad_share", "safe_cosine"):
+    safe_columns = ("safe_violation_rate", "safe_grad_share", "safe_cosine", "expected_safe_violation_rate")
+    for key in safe_columns:
         del older[key]
     (tmp_path / "barrier_balance_PointGoal1_beta10_seed2.json").write_text(json.dumps(run(2, [older])))
     (tmp_path / "barrier_balance_PointGoal1_other_seed0.json").write_text(json.dumps(run(0, [older], label="other")))
     lines = readme_results.barrier_balance_lines(tmp_path, "PointGoal1")
     cells = next(line for line in lines if line.startswith("| 5,000 | 3 |")).strip("|").split("|")
-    assert [cell.strip() for cell in cells[2:]] == ["2.33"] * (columns - 3) + ["1.5"] * 3
-    assert next(line for line in lines if line.startswith("| 5,000 | 1 |")).endswith("| 4 | - | - | - |")
+    assert [cell.strip() for cell in cells[2:]] == ["2.33"] * (columns - 4) + ["1.5"] * 4
+    assert next(line for line in lines if line.startswith("| 5,000 | 1 |")).endswith("| 4 | - | - | - | - |")
 
 
 def test_random_action_cost_rows_give_the_cost_per_env_step_in_the_suite_s_task_order(tmp_path):
