@@ -167,7 +167,12 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         the trajectory goes on from, or ``"expected"``, ``E(s_t | s_{t-1})`` as eq. ``eq:barrier`` writes it (the
         recurrent state ``h_t`` with the prior's mean in place of the sampled ``z_t``; the gradient still reaches the
         actor through ``h_t``). A sample puts the prior's noise into every difference ``B(s_t) - B(s_{t-1})``, and the
-        one-sided hinge counts its downward half as a violation even where the expected step keeps ``B``
+        one-sided hinge counts its downward half as a violation even where the expected step keeps ``B``. The noise
+        is a small part of why the condition binds between safe latents: on the checkpoints of PointGoal1 runs
+        trained with ``"sample"`` (``benchmarks/barrier_balance.py``, means of 3 seeds), reading the expected latent
+        lowered the share of safe-to-safe transitions that miss it from 0.125 / 0.112 to 0.075 / 0.064 at 50k / 95k env
+        steps (``barrier_coefs`` 500, ``barrier_decrease_margin`` 0.0002) and from 0.625 to 0.595 at 95k (10, the
+        written margin)
     :param barrier_coefs: ``beta``: weights of the safe, decrease and unsafe terms (the paper's code: 1, 1, 1, its
         decrease hinge on its own scale). The decrease term trains ``B`` as well as the actor, so weighted far above
         the other two it flattens ``B`` instead of steering the policy: with the paper's code's weights on this scale
