@@ -150,7 +150,12 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         0-2) the held-out posteriors' mean ``B`` was 0.04-0.08 at 0.01 and 0.28-0.77 at 0.1
     :param barrier_alpha: ``alpha`` of eq. ``eq:barrier`` (the paper's code: 0.02). On a trajectory that holds ``B``
         steady the decrease hinge stays active below ``B = eta / alpha`` and pulls each start state's ``B`` down:
-        it was active on 86-93% of imagined transitions in those runs (``eta / alpha`` = 0.5 and 5)
+        it was active on 86-93% of imagined transitions in those runs (``eta / alpha`` = 0.5 and 5). A larger
+        ``alpha`` lets ``B`` fall further between safe latents: on PointGoal1 (100k env steps, 3 seeds,
+        ``barrier_coefs`` 500, ``barrier_decrease_margin`` 0.0002, ``benchmarks/safety_suite.py``) 0.5 paid Cost Regret
+        0.020 with a final Cost Return of 15.1 and a Reward Return of 0.62, against 0.029, 0 and -0.30 at 0.02; the
+        share of imagined safe-to-safe transitions missing the condition fell to 0.004-0.04 from 20k on
+        (``benchmarks/barrier_balance.py``), yet they still gave 80-95% of the barrier's gradient into the actor
     :param barrier_decrease_margin: the margin of the decrease term alone; None: ``barrier_margin``, as eq.
         ``l_barrier`` is written. The paper's code puts its margin on the derivative ``(B_t - B_{t-1}) / dt + B_t``
         with ``dt = alpha`` (and weighs that hinge 100, i.e. ``100 / dt`` on this scale: ``barrier_coefs[1]`` sets it
