@@ -888,7 +888,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             # Outside the barrier mode the barrier still learns (for diagnostics) but does not shape the actor.
             decrease_features = features if self.safety_mode == "barrier" else detached
             decrease_values = self._detach_start(policy.barrier(decrease_features))
-            decrease_next_values = self._expected_next_values(decrease_features)
+            decrease_next_values = self.expected_next_values(decrease_features)
             safety_loss, barrier_metrics = self._barrier_loss(
                 policy.barrier(detached), decrease_values, unsafe, decrease_next_values
             )
@@ -927,8 +927,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         deter = features[1:, ..., : self.policy.deter_size]
         return th.cat([deter, self.policy.world_model.rssm.prior(deter).mean.to(deter.dtype)], dim=-1)
 
-    def _expected_next_values(self, features: th.Tensor) -> th.Tensor | None:
-        """``B(E(s_t | s_{t-1}))`` ``(H, N)`` with ``barrier_next_state="expected"``, else None."""
+    def expected_next_values(self, features: th.Tensor) -> th.Tensor | None:
+        """
+        The decrease term's ``B(s_t)`` where it is not ``B`` on ``features[1:]``: ``B(E(s_t | s_{t-1}))`` ``(H, N)``
+        from ``(H + 1, N, F)`` features with ``barrier_next_state="expected"``, None with ``"sample"``.
+        """
         if self.barrier_next_state != "expected":
             return None
         return self.policy.barrier(self.expected_next_features(features))
@@ -967,7 +970,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             with self._autocast():
                 refit_values = policy.barrier(detached)
                 with frozen(policy.world_model):
-                    refit_next = self._expected_next_values(detached)
+                    refit_next = self.expected_next_values(detached)
                 refit_loss, _ = self._barrier_loss(refit_values, self._detach_start(refit_values), losses.unsafe, refit_next)
             # Weighted as in the first step, so the barrier's Adam moments see one gradient scale.
             self._optimize(policy.actor_optimizer, barrier_weight * refit_loss, barrier_parameters, metrics)

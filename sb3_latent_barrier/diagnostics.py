@@ -174,9 +174,7 @@ def imagined_barrier_profile(
     with th.no_grad():
         barrier = policy.barrier(trajectory)  # (H + 1, N)
         unsafe = model.predict_cost(trajectory) > model.safety_threshold
-        next_barrier = (
-            policy.barrier(model.expected_next_features(trajectory)) if model.barrier_next_state == "expected" else None
-        )
+        next_barrier = model.expected_next_values(trajectory)
         active = decrease_hinge(barrier, model.decrease_margin, model.barrier_alpha, next_barrier) > 0
         agreement = th.where(unsafe[1:], barrier[1:] < 0, barrier[1:] > 0)
     return ImaginedBarrierProfile(
