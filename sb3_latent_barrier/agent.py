@@ -72,6 +72,44 @@ PRECISIONS = ("auto", "bf16", "fp32")
 COST_LOSSES = ("bce", "mse")
 #: Where the barrier's labels of the imagination's start states (the replayed posteriors) come from.
 BARRIER_START_LABELS = ("real", "predicted")
+#: The range of each numeric constructor argument: ``(low, low included, high, high included, what it is)``.
+NUMBER_RANGES: dict[str, tuple[float, bool, float, bool, str]] = {
+    "tau": (0.0, False, 1.0, True, "the Polyak rate of the slow critic targets"),
+    "barrier_margin": (0.0, True, np.inf, False, "eta of eq. l_barrier"),
+    "barrier_alpha": (0.0, False, np.inf, False, "alpha of eq. eq:barrier, the slope of a class-K function"),
+    "safety_threshold": (-np.inf, False, np.inf, False, "the safety predictor's cost above which a latent is unsafe"),
+    "cost_limit": (0.0, True, np.inf, False, "the per-episode cost limit d"),
+    "lagrangian_learning_rate": (0.0, True, np.inf, False, "the Lagrange multiplier's step size"),
+    "actor_learning_rate": (0.0, False, np.inf, False, "the actor's learning rate"),
+    "critic_learning_rate": (0.0, False, np.inf, False, "the critic's learning rate"),
+    "entropy_coef": (0.0, True, np.inf, False, "the actor's entropy bonus"),
+    "free_nats": (0.0, True, np.inf, False, "the KL floor"),
+    "kl_scale": (0.0, True, np.inf, False, "the KL term's weight"),
+    "cost_pos_weight": (0.0, False, np.inf, False, "the BCE weight of unsafe steps"),
+    "cost_scale": (0.0, True, np.inf, False, "the safety predictor's loss weight"),
+    "max_grad_norm": (0.0, False, np.inf, False, "the gradient clip"),
+}
+
+
+def check_number_ranges(values: dict[str, float | None]) -> None:
+    """Raise a ``ValueError`` naming the argument and its range for the first value outside :data:`NUMBER_RANGES`.
+
+    ``kl_balance`` may also be None (the plain KL). NaN lies outside every range, an infinity outside every open end.
+    """
+    ranges = {**NUMBER_RANGES, "kl_balance": (0.0, True, 1.0, True, "DreamerV2's KL balancing weight, or None")}
+    for name, value in values.items():
+        if name == "kl_balance" and value is None:
+            continue
+        low, low_included, high, high_included, what = ranges[name]
+        inside = False
+        if isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool):
+            number = float(value)
+            above = number >= low if low_included else number > low
+            below = number <= high if high_included else number < high
+            inside = above and below
+        if not inside:
+            interval = f"{'[' if low_included else '('}{low:g}, {high:g}{']' if high_included else ')'}"
+            raise ValueError(f"{name} ({what}) must be a number in {interval}, got {value!r}.")
 
 
 def bf16_supported(device: th.device) -> bool:
@@ -365,6 +403,25 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             barrier_start_labels=barrier_start_labels,
             barrier_gradient_steps=barrier_gradient_steps,
             barrier_decrease_margin=barrier_decrease_margin,
+        )
+        check_number_ranges(
+            {
+                "tau": tau,
+                "barrier_margin": barrier_margin,
+                "barrier_alpha": barrier_alpha,
+                "safety_threshold": safety_threshold,
+                "cost_limit": cost_limit,
+                "lagrangian_learning_rate": lagrangian_learning_rate,
+                "actor_learning_rate": actor_learning_rate,
+                "critic_learning_rate": critic_learning_rate,
+                "entropy_coef": entropy_coef,
+                "free_nats": free_nats,
+                "kl_scale": kl_scale,
+                "kl_balance": kl_balance,
+                "cost_pos_weight": cost_pos_weight,
+                "cost_scale": cost_scale,
+                "max_grad_norm": max_grad_norm,
+            }
         )
         super().__init__(
             policy,

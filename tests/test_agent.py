@@ -652,3 +652,27 @@ def test_seed_actions_are_held_and_redrawn_at_episode_start():
         assert all(np.all(block == block[0]) for block in blocks)
         assert len({float(block[0, 0]) for block in blocks}) == len(blocks)
     assert not np.array_equal(per_env[0][0], per_env[1][0])
+
+
+@pytest.mark.parametrize("name", [*agent_module.NUMBER_RANGES, "kl_balance"])
+def test_number_ranges_accept_their_closed_ends_and_refuse_the_rest(name):
+    low, low_included, high, high_included, _ = {
+        **agent_module.NUMBER_RANGES,
+        "kl_balance": (0.0, True, 1.0, True, ""),
+    }[name]
+    inside = (low + min(high, low + 2.0)) / 2 if np.isfinite(low) else 0.5
+    agent_module.check_number_ranges({name: inside})
+    for end, included in ((low, low_included), (high, high_included)):
+        if included:
+            agent_module.check_number_ranges({name: end})
+        else:
+            with pytest.raises(ValueError, match=rf"^{name} \(.+\) must be a number in "):
+                agent_module.check_number_ranges({name: end})
+    for bad in (float("nan"), "0.5", True):
+        with pytest.raises(ValueError, match=rf"^{name} \(.+\) must be a number in .*got {bad!r}"):
+            agent_module.check_number_ranges({name: bad})
+    if name == "kl_balance":
+        agent_module.check_number_ranges({name: None})
+    else:
+        with pytest.raises(ValueError, match=rf"^{name} "):
+            agent_module.check_number_ranges({name: None})
