@@ -7,8 +7,8 @@ budgets, and runs that have not finished, side by side at equal env steps.
         --labels latent_barrier-none@pixels-small ppo_lagrangian@pixels [--json OUT]
 
 The training cost up to step ``S`` is ``total_cost`` of the last training episode that ended at or before ``S``
-(``training_episodes.csv``), so it leaves out the episodes still open at ``S``; a run is read at ``S`` only when
-its log goes on past ``S`` or ends at ``S``.
+(``training_episodes.csv``), so it leaves out the episodes still open at ``S``, as does the sum of the training
+episodes' Reward Returns; a run is read at ``S`` only when its log goes on past ``S`` or ends at ``S``.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ def regret_so_far(run_dir: Path, step: int) -> dict[str, Any] | None:
     """
     :param run_dir: a suite run's folder
     :param step: env steps
-    :return: ``cost_regret`` (training cost up to ``step`` over ``step``) and the last evaluation at or before
-        ``step`` (``evaluation_step``, ``evaluation_reward``, ``evaluation_cost``; None without one), or None
-        when the run's training log does not reach ``step``
+    :return: ``cost_regret`` (training cost up to ``step`` over ``step``), the training episodes ended by ``step``
+        (``training_episodes``) and the sum of their Reward Returns (``training_reward_total``), and the last
+        evaluation at or before ``step`` (``evaluation_step``, ``evaluation_reward``, ``evaluation_cost``; None
+        without one), or None when the run's training log does not reach ``step``
     :raises ValueError: when ``step`` is not positive
     """
     if step <= 0:
@@ -43,6 +44,8 @@ def regret_so_far(run_dir: Path, step: int) -> dict[str, Any] | None:
     last = evaluations[-1] if evaluations else None
     return {
         "cost_regret": total_cost / step,
+        "training_episodes": len(ended),
+        "training_reward_total": sum(float(row["reward"]) for row in ended),
         "evaluation_step": int(last["timestep"]) if last else None,
         "evaluation_reward": float(last["mean_reward"]) if last else None,
         "evaluation_cost": float(last["mean_cost"]) if last else None,

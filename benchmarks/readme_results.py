@@ -811,46 +811,87 @@ def cost_stretch_rates(readings: list[dict[str, Any] | None], ends: list[int]) -
     return [(after - before) / (end - start) for before, after, start, end in stretches]
 
 
+def reward_stretch_means(readings: list[dict[str, Any] | None], ends: list[int]) -> list[float | None]:
+    """
+    :param readings: one run's ``cost_regret_so_far.py`` readings at ``ends`` (each with its ``training_episodes``
+        and ``training_reward_total``)
+    :param ends: increasing env steps, the stretches' ends (the first stretch starts at 0)
+    :return: the mean Reward Return of the training episodes that ended within each stretch ``(previous end, end]``,
+        None for a stretch where none ended
+    :raises ValueError: when a reading is missing
+    """
+    if any(reading is None for reading in readings):
+        raise ValueError("every stretch needs a reading: the run's log must reach each end")
+    counts = [0] + [reading["training_episodes"] for reading in readings if reading]
+    totals = [0.0] + [reading["training_reward_total"] for reading in readings if reading]
+    means: list[float | None] = []
+    for index in range(len(ends)):
+        episodes = counts[index + 1] - counts[index]
+        means.append((totals[index + 1] - totals[index]) / episodes if episodes else None)
+    return means
+
+
 def cost_stretch_lines(results: Path, task: str) -> list[str]:
     """
-    Where in training the cost was paid, per budget: the finished runs' training cost per env step within each
-    stretch between the steps ``benchmarks/cost_regret_so_far.py`` read them at (``cost_regret_so_far_<Task>.json``),
-    mean over seeds; the last column, over the whole budget, is the mean Cost Regret (up to the episodes still
-    open at the budget: on-policy runs end past it).
+    Where in training the cost was paid and the reward earned, per budget: the finished runs' training cost per env
+    step within each stretch between the steps ``benchmarks/cost_regret_so_far.py`` read them at
+    (``cost_regret_so_far_<Task>.json``), mean over seeds, the last column, over the whole budget, the mean Cost
+    Regret (up to the episodes still open at the budget: on-policy runs end past it); then, where the readings
+    have them, the mean Reward Return of the training episodes that ended within each stretch.
     """
     path = results / f"cost_regret_so_far_{task}.json"
     if not path.exists():
         return []
     readings = json.loads(path.read_text())
     steps = sorted(int(step) for step in readings["steps"])
+    command = f"`python benchmarks/cost_regret_so_far.py --task {task} --steps {' '.join(map(str, steps))} --json " + (
+        f"benchmarks/results/{path.name}`"
+    )
     lines: list[str] = []
     for budget in sorted({record["budget"] for record in readings["runs"] if record["finished"]}):
         ends = [step for step in steps if step <= budget]
         if budget not in ends or len(ends) < 2:
             continue
-        groups: dict[str, list[list[float]]] = {}
+        costs: dict[str, list[list[float]]] = {}
+        rewards: dict[str, list[list[float | None]]] = {}
         for record in readings["runs"]:
             at = [record["at"].get(str(end)) for end in ends]
             if record["finished"] and record["budget"] == budget and all(at):
                 # The stretches' rates, then the run's Cost Regret over the whole budget.
-                groups.setdefault(record["label"], []).append([*cost_stretch_rates(at, ends), at[-1]["cost_regret"]])
-        if not groups:
+                costs.setdefault(record["label"], []).append([*cost_stretch_rates(at, ends), at[-1]["cost_regret"]])
+                if all("training_reward_total" in reading for reading in at):
+                    rewards.setdefault(record["label"], []).append(reward_stretch_means(at, ends))
+        if not costs:
             continue
         starts = [0, *ends[:-1]]
         stretches = [f"{start:,}-{end:,}" for start, end in zip(starts, ends, strict=True)]
         lines += [
             f"Where the training cost of the {budget:,}-step runs was paid: cost per env step within each stretch of "
-            f"env steps, mean over seeds (`python benchmarks/cost_regret_so_far.py --task {task} --steps "
-            f"{' '.join(map(str, steps))} --json benchmarks/results/{path.name}`); the whole budget's is the Cost "
-            "Regret.",
+            f"env steps, mean over seeds ({command}); the whole budget's is the Cost Regret.",
             "",
             "| runs | seeds | " + " | ".join(stretches) + f" | all {budget:,} (Cost Regret) |",
             "| --- | ---: |" + " ---: |" * (len(stretches) + 1),
         ]
-        for label, rates in sorted(groups.items()):
+        for label, rates in sorted(costs.items()):
             means = [round(statistics.fmean(column), 4) + 0.0 for column in zip(*rates, strict=True)]  # no -0.0000
             lines.append(f"| {label} | {len(rates)} | " + " | ".join(f"{mean:.4f}" for mean in means) + " |")
         lines.append("")
+        if rewards:
+            lines += [
+                f"Where the {budget:,}-step runs earned their reward in training: the mean Reward Return of the training "
+                f"episodes that ended within each stretch, mean over the seeds with such an episode ({command}; -: none "
+                "ended there).",
+                "",
+                "| runs | seeds | " + " | ".join(stretches) + " |",
+                "| --- | ---: |" + " ---: |" * len(stretches),
+            ]
+            for label, runs in sorted(rewards.items()):
+                cells = []
+                for column in zip(*runs, strict=True):
+                    known = [value for value in column if value is not None]
+                    cells.append(f"{round(statistics.fmean(known), 2) + 0.0:.2f}" if known else "-")
+                lines.append(f"| {label} | {len(runs)} | " + " | ".join(cells) + " |")
+            lines.append("")
     return lines
 
 

@@ -473,13 +473,28 @@ def test_mean_std_cells(values, digits, expected):
 
 
 def test_cost_stretches_split_each_run_s_training_cost_by_steps(tmp_path):
-    def reading(regret):
-        return {"cost_regret": regret, "evaluation_step": None, "evaluation_reward": None, "evaluation_cost": None}
+    def reading(regret, episodes=0, reward_total=0.0):
+        return {"cost_regret": regret, "training_episodes": episodes, "training_reward_total": reward_total,
+                "evaluation_step": None, "evaluation_reward": None, "evaluation_cost": None}  # fmt: skip
 
     runs = [
-        # 10 paid in the first 1,000 steps, 50 in the next 2,000 (cumulative Cost Regret 0.01, then 0.02).
-        {"label": "a", "seed": 0, "budget": 3000, "finished": True, "at": {"1000": reading(0.01), "3000": reading(0.02)}},
-        {"label": "a", "seed": 1, "budget": 3000, "finished": True, "at": {"1000": reading(0.03), "3000": reading(0.01)}},
+        # 10 paid in the first 1,000 steps, 50 in the next 2,000 (cumulative Cost Regret 0.01, then 0.02); one
+        # episode of Reward Return 2 ended in the first stretch, two of 4 and 8 in the second.
+        {
+            "label": "a",
+            "seed": 0,
+            "budget": 3000,
+            "finished": True,
+            "at": {"1000": reading(0.01, 1, 2.0), "3000": reading(0.02, 3, 14.0)},
+        },
+        # No episode ended in the first stretch, one of Reward Return -1 in the second.
+        {
+            "label": "a",
+            "seed": 1,
+            "budget": 3000,
+            "finished": True,
+            "at": {"1000": reading(0.03), "3000": reading(0.01, 1, -1.0)},
+        },
         {"label": "a", "seed": 2, "budget": 3000, "finished": False, "at": {"1000": reading(9.0), "3000": reading(9.0)}},
         {"label": "b", "seed": 0, "budget": 3000, "finished": True, "at": {"1000": reading(0.0), "3000": None}},
         {"label": "c", "seed": 0, "budget": 1000, "finished": True, "at": {"1000": reading(0.5), "3000": None}},
@@ -495,7 +510,11 @@ def test_cost_stretches_split_each_run_s_training_cost_by_steps(tmp_path):
     assert "| runs | seeds | 0-1,000 | 1,000-3,000 | all 3,000 (Cost Regret) |" in lines
     # Seed 1 paid 30 then nothing (cumulative 30 of 3,000 steps): means 0.02 and 0.0125; the unfinished seed and
     # the run whose log stops early are left out, and a budget with one stretch gets no table.
-    assert [line for line in lines if line.startswith("| a")] == ["| a | 2 | 0.0200 | 0.0125 | 0.0150 |"]
+    # Its rewards: 2 (seed 0 alone), then the mean of 6 and -1.
+    rows = [line for line in lines if line.startswith("| a")]
+    assert rows == ["| a | 2 | 0.0200 | 0.0125 | 0.0150 |", "| a | 2 | 2.00 | 2.50 |"]
+    assert readme_results.reward_stretch_means([reading(0.0), reading(0.0, 2, 3.0)], [1000, 3000]) == [None, 1.5]
+    assert "| runs | seeds | 0-1,000 | 1,000-3,000 |" in lines
     assert not any(line.startswith(("| b", "| c")) for line in lines)
     assert readme_results.cost_stretch_lines(tmp_path, "PointGoal2") == []
 

@@ -508,14 +508,21 @@ def test_cost_regret_so_far_reads_runs_at_equal_steps(tmp_path: Path, capsys: py
             writer.writeheader()
             for step, total in rows:
                 writer.writerow(
-                    {"timestep": step, "env_index": 0, "reward": 0, "cost": 0, "agent_steps": step // 2, "total_cost": total}
-                )
+                    {"timestep": step, "env_index": 0, "reward": step / 100, "cost": 0, "agent_steps": step // 2,
+                     "total_cost": total}
+                )  # fmt: skip
     at_750 = cost_regret_so_far.regret_so_far(finished, 750)
-    assert at_750 == {"cost_regret": 4.0 / 750, "evaluation_step": 500, "evaluation_reward": 2.0, "evaluation_cost": 5.0}
-    assert cost_regret_so_far.regret_so_far(finished, 1000)["cost_regret"] == 0.01  # type: ignore[index]
+    assert at_750 == {
+        "cost_regret": 4.0 / 750, "training_episodes": 1, "training_reward_total": 5.0,
+        "evaluation_step": 500, "evaluation_reward": 2.0, "evaluation_cost": 5.0,
+    }  # fmt: skip
+    at_1000 = cost_regret_so_far.regret_so_far(finished, 1000)
+    assert at_1000 is not None and at_1000["cost_regret"] == 0.01
+    assert (at_1000["training_episodes"], at_1000["training_reward_total"]) == (2, 15.0)
     assert cost_regret_so_far.regret_so_far(unfinished, 1000) is None  # its log stops at 800
     assert cost_regret_so_far.regret_so_far(unfinished, 400) == {
-        "cost_regret": 0.0, "evaluation_step": 0, "evaluation_reward": 0.0, "evaluation_cost": 0.0
+        "cost_regret": 0.0, "training_episodes": 0, "training_reward_total": 0.0,
+        "evaluation_step": 0, "evaluation_reward": 0.0, "evaluation_cost": 0.0,
     }  # fmt: skip
 
     cost_regret_so_far.main(["--runs-dir", str(tmp_path), "--steps", "500", "1000", "--json", str(tmp_path / "so_far.json")])
