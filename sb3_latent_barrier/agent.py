@@ -193,7 +193,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ``barrier_coefs`` 500, ``barrier_decrease_margin`` 0.0002, ``benchmarks/safety_suite.py``) 0.5 paid Cost Regret
         0.020 with a final Cost Return of 15.1 and a Reward Return of 0.62, against 0.029, 0 and -0.30 at 0.02; the
         share of imagined safe-to-safe transitions missing the condition fell to 0.004-0.04 from 20k on
-        (``benchmarks/barrier_balance.py``), yet they still gave 80-95% of the barrier's gradient into the actor
+        (``benchmarks/barrier_balance.py``), yet they still gave 80-95% of the barrier's gradient into the actor.
+        1.0 (``B`` may halve in a step) paid Cost Regret 0.028 (final Cost Return 3.1, Reward Return 1.02): more cost
+        in training than 0.5 and little more reward
     :param barrier_decrease_margin: the margin of the decrease term alone; None: ``barrier_margin``, as eq.
         ``l_barrier`` is written. The paper's code puts its margin on the derivative ``(B_t - B_{t-1}) / dt + B_t``
         with ``dt = alpha`` (and weighs that hinge 100, i.e. ``100 / dt`` on this scale: ``barrier_coefs[1]`` sets it
