@@ -938,11 +938,13 @@ def barrier_balance_lines(results: Path, task: str) -> list[str]:
             "| ---: | ---: |" + " ---: |" * len(BALANCE_COLUMNS),
         ]
         for step, entries in sorted(by_step.items()):
-            # Means over the runs that measured a column (files written before a column was added lack it).
+            # Means over the runs that measured a column (files written before a column was added lack it; a
+            # share of no violating transitions is NaN); a mean over fewer runs than the row's says over how many.
             cells = []
             for key, _ in BALANCE_COLUMNS:
                 values = [entry[key] for entry in entries if key in entry and not math.isnan(entry[key])]
-                cells.append(f"{statistics.fmean(values):.3g}" if values else "-")
+                fewer = f" ({len(values)} of {len(entries)} runs)" if 0 < len(values) < len(entries) else ""
+                cells.append(f"{statistics.fmean(values):.3g}{fewer}" if values else "-")
             lines.append(f"| {step:,} | {len(entries)} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines

@@ -558,8 +558,15 @@ def test_barrier_balance_rows_average_each_checkpoint_step_over_the_runs_that_me
     (tmp_path / "barrier_balance_PointGoal1_other_seed0.json").write_text(json.dumps(run(0, [older], label="other")))
     lines = readme_results.barrier_balance_lines(tmp_path, "PointGoal1")
     cells = next(line for line in lines if line.startswith("| 5,000 | 3 |")).strip("|").split("|")
-    assert [cell.strip() for cell in cells[2:]] == ["2.33"] * (columns - 4) + ["1.5"] * 4
+    assert [cell.strip() for cell in cells[2:]] == ["2.33"] * (columns - 4) + ["1.5 (2 of 3 runs)"] * 4
     assert next(line for line in lines if line.startswith("| 5,000 | 1 |")).endswith("| 4 | - | - | - | - |")
+    # A share of no violating transitions is NaN: the mean leaves it out and says over how many runs it is.
+    undefined = {**entry(5000, 6.0), "safe_grad_share": float("nan")}
+    (tmp_path / "barrier_balance_PointGoal1_beta10_seed2.json").write_text(json.dumps(run(2, [undefined])))
+    lines = readme_results.barrier_balance_lines(tmp_path, "PointGoal1")
+    cells = [cell.strip() for cell in next(line for line in lines if line.startswith("| 5,000 | 3 |")).strip("|").split("|")]
+    share = [key for key, _ in readme_results.BALANCE_COLUMNS].index("safe_grad_share")
+    assert cells[2 + share] == "1.5 (2 of 3 runs)" and cells[2] == "3"
 
 
 def test_random_action_cost_rows_give_the_cost_per_env_step_in_the_suite_s_task_order(tmp_path):
