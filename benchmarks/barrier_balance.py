@@ -5,7 +5,9 @@ For each checkpoint (a model saved by SB3's ``CheckpointCallback``, ``rl_model_<
 batches from the run's replay buffer as it stood at that checkpoint (the rows stored by then: a buffer that never
 wrapped keeps every earlier row where it was, so one late replay buffer serves every earlier checkpoint), computes the
 loss terms of one update exactly as the agent does (:meth:`~sb3_latent_barrier.LatentBarrierAgent.behavior_losses`;
-nothing is stepped) and reports, mean over the batches:
+nothing is stepped) and reports, mean over the batches (a ratio is undefined in a batch where its denominator is
+zero, e.g. ``safe_grad_share`` where the barrier sent the actor no gradient; its mean is over the other batches, and
+NaN only where every batch left it undefined):
 
 - ``actor_objective``: ``J``, the weighted imagined lambda-return, and ``barrier_loss``: ``beta . L_b``;
 - ``return_grad_norm``: the norm of the gradient ``-J`` (with the entropy bonus) sends into the actor's weights, and
@@ -33,6 +35,7 @@ A suite run keeps its last ``--keep`` checkpoints; copy the earlier model files 
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import shlex
 import statistics
@@ -147,7 +150,13 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
                 "safe_cosine": gradient_cosine(safe_grad, return_grad),
             }
         )
-    return {key: statistics.fmean(row[key] for row in rows) for key in rows[0]}
+    return {key: mean_over_defined([row[key] for row in rows]) for key in rows[0]}
+
+
+def mean_over_defined(values: Sequence[float]) -> float:
+    """The mean of the values that are not NaN, or NaN where none is."""
+    defined = [value for value in values if not math.isnan(value)]
+    return statistics.fmean(defined) if defined else float("nan")
 
 
 def measure(checkpoints: Sequence[Path], replay_buffer: Path | None, batches: int, seed: int) -> list[dict[str, Any]]:

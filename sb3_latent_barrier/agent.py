@@ -193,7 +193,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ``barrier_coefs`` 500, ``barrier_decrease_margin`` 0.0002, ``benchmarks/safety_suite.py``) 0.5 paid Cost Regret
         0.020 with a final Cost Return of 15.1 and a Reward Return of 0.62, against 0.029, 0 and -0.30 at 0.02; the
         share of imagined safe-to-safe transitions missing the condition fell to 0.004-0.04 from 20k on
-        (``benchmarks/barrier_balance.py``), yet they still gave 80-95% of the barrier's gradient into the actor.
+        (``benchmarks/barrier_balance.py``), yet they still gave 87-95% of the barrier's gradient into the actor.
         1.0 (``B`` may halve in a step) paid Cost Regret 0.028 (final Cost Return 3.1, Reward Return 1.02): more cost
         in training than 0.5 and little more reward
     :param barrier_decrease_margin: the margin of the decrease term alone; None: ``barrier_margin``, as eq.

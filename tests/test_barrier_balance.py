@@ -123,3 +123,9 @@ def test_buffer_as_of_keeps_the_rows_stored_by_a_checkpoint(tmp_path):
         barrier_balance.buffer_as_of(model.replay_buffer, 60)
     with pytest.raises(ValueError, match=r"not named as SB3's CheckpointCallback names models"):
         barrier_balance.checkpoint_steps(Path("agent.zip"))
+
+
+def test_batch_means_leave_out_the_batches_where_a_ratio_is_undefined():
+    assert barrier_balance.mean_over_defined([1.0, float("nan"), 3.0]) == 2.0
+    assert barrier_balance.mean_over_defined([0.5]) == 0.5
+    assert math.isnan(barrier_balance.mean_over_defined([float("nan"), float("nan")]))
