@@ -88,19 +88,22 @@ NUMBER_RANGES: dict[str, tuple[float, bool, float, bool, str]] = {
     "cost_pos_weight": (0.0, False, np.inf, False, "the BCE weight of unsafe steps"),
     "cost_scale": (0.0, True, np.inf, False, "the safety predictor's loss weight"),
     "max_grad_norm": (0.0, False, np.inf, False, "the gradient clip"),
+    "kl_balance": (0.0, True, 1.0, True, "DreamerV2's KL balancing weight, or None"),
 }
+#: The numeric arguments that may also be None (``kl_balance``: the plain KL).
+NONE_ALLOWED = ("kl_balance",)
 
 
 def check_number_ranges(values: dict[str, float | None]) -> None:
     """Raise a ``ValueError`` naming the argument and its range for the first value outside :data:`NUMBER_RANGES`.
 
-    ``kl_balance`` may also be None (the plain KL). NaN lies outside every range, an infinity outside every open end.
+    The names in :data:`NONE_ALLOWED` may also be None. NaN lies outside every range, an infinity outside every open
+    end.
     """
-    ranges = {**NUMBER_RANGES, "kl_balance": (0.0, True, 1.0, True, "DreamerV2's KL balancing weight, or None")}
     for name, value in values.items():
-        if name == "kl_balance" and value is None:
+        if value is None and name in NONE_ALLOWED:
             continue
-        low, low_included, high, high_included, what = ranges[name]
+        low, low_included, high, high_included, what = NUMBER_RANGES[name]
         inside = False
         if isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool):
             number = float(value)

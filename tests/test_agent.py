@@ -654,12 +654,9 @@ def test_seed_actions_are_held_and_redrawn_at_episode_start():
     assert not np.array_equal(per_env[0][0], per_env[1][0])
 
 
-@pytest.mark.parametrize("name", [*agent_module.NUMBER_RANGES, "kl_balance"])
+@pytest.mark.parametrize("name", list(agent_module.NUMBER_RANGES))
 def test_number_ranges_accept_their_closed_ends_and_refuse_the_rest(name):
-    low, low_included, high, high_included, _ = {
-        **agent_module.NUMBER_RANGES,
-        "kl_balance": (0.0, True, 1.0, True, ""),
-    }[name]
+    low, low_included, high, high_included, _ = agent_module.NUMBER_RANGES[name]
     inside = (low + min(high, low + 2.0)) / 2 if np.isfinite(low) else 0.5
     agent_module.check_number_ranges({name: inside})
     for end, included in ((low, low_included), (high, high_included)):
@@ -671,7 +668,7 @@ def test_number_ranges_accept_their_closed_ends_and_refuse_the_rest(name):
     for bad in (float("nan"), "0.5", True):
         with pytest.raises(ValueError, match=rf"^{name} \(.+\) must be a number in .*got {bad!r}"):
             agent_module.check_number_ranges({name: bad})
-    if name == "kl_balance":
+    if name in agent_module.NONE_ALLOWED:
         agent_module.check_number_ranges({name: None})
     else:
         with pytest.raises(ValueError, match=rf"^{name} "):
