@@ -94,6 +94,36 @@ NUMBER_RANGES: dict[str, tuple[float, bool, float, bool, str]] = {
 NONE_ALLOWED = ("kl_balance",)
 
 
+#: Each string argument's choices, and how the message that refuses another value lists them.
+ARGUMENT_CHOICES: dict[str, tuple[tuple[str, ...], str]] = {
+    "safety_mode": (SAFETY_MODES, f"one of {', '.join(SAFETY_MODES)}"),
+    "cost_loss": (COST_LOSSES, "'bce' (class-weighted) or 'mse' (the paper)"),
+    "barrier_start_labels": (
+        BARRIER_START_LABELS,
+        "'real' (the replayed cost) or 'predicted' (the safety predictor, as on imagined latents)",
+    ),
+    "barrier_scale": (
+        BARRIER_SCALES,
+        "'constant' (beta alone, the paper), 'return' (beta times the imagined returns' running spread) or 'cost' "
+        "(beta times 1 + a Lagrange multiplier on the imagined cost rate)",
+    ),
+    "barrier_next_state": (
+        BARRIER_NEXT_STATES,
+        "'sample' (the sampled imagined latent) or 'expected' (E(s_t | s_{t-1}), the prior's mean, as eq. eq:barrier "
+        "writes the decrease condition)",
+    ),
+    "precision": (PRECISIONS, f"one of {', '.join(PRECISIONS)}"),
+}
+
+
+def check_choices(values: dict[str, str]) -> None:
+    """Raise a ``ValueError`` naming the argument and its choices for the first value outside :data:`ARGUMENT_CHOICES`."""
+    for name, value in values.items():
+        choices, described = ARGUMENT_CHOICES[name]
+        if value not in choices:
+            raise ValueError(f"Unknown {name} {value!r}: choose {described}.")
+
+
 def check_number_ranges(values: dict[str, float | None]) -> None:
     """Raise a ``ValueError`` naming the argument and its range for the first value outside :data:`NUMBER_RANGES`.
 
@@ -136,7 +166,8 @@ class BehaviorLosses(NamedTuple):
     policy_loss: th.Tensor
     #: ``beta . L_b`` (eq. ``l_barrier``); its decrease term reaches the actor in the barrier mode only
     safety_loss: th.Tensor
-    #: the factor on ``safety_loss`` in the actor's loss: ``max(1, S)`` with ``barrier_scale="return"``, else 1
+    #: the factor on ``safety_loss`` in the actor's loss: ``max(1, S)`` with ``barrier_scale="return"``,
+    #: ``1 + lambda`` with ``"cost"``, else 1
     barrier_weight: float
     #: reward lambda-returns ``(H, N)``
     returns: th.Tensor
@@ -154,7 +185,7 @@ class BehaviorLosses(NamedTuple):
     decrease_next_values: th.Tensor | None
     #: cost lambda-returns ``(H, N)`` (Lagrangian mode), else None
     cost_returns: th.Tensor | None
-    #: the imagined per-step cost rate (Lagrangian mode), else None
+    #: the imagined per-step cost rate (Lagrangian mode and ``barrier_scale="cost"``), else None
     imagined_cost_rate: th.Tensor | None
     metrics: dict[str, th.Tensor]
 
@@ -243,7 +274,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         than 1 (while ``S < 1`` it is the paper's loss: on PointGoal1, 100k env steps, ``barrier_coefs`` 10, the
         spread stayed 0.08-0.82, mean of 3 seeds, ``benchmarks/barrier_balance.py``). Under Adam this is, up to its
         epsilon and the drift of ``S`` between updates, the step of dividing ``J`` by ``max(1, S)``; it departs from
-        eq. ``l_policy``
+        eq. ``l_policy``. ``"cost"`` (barrier mode only): ``-J + (1 + lambda) beta . L_b``, with ``lambda >= 0`` the
+        Lagrange multiplier of the Lagrangian mode, moved by the same projected ascent on the imagined cost rate
+        against ``cost_limit`` (``lagrangian_learning_rate``; logged as ``train/lagrange_multiplier``, saved with the
+        model): ``beta`` is the least weight, and the barrier presses harder only while the policy is predicted to
+        pay more than the limit
     :param safety_threshold: an imagined latent is unsafe where the safety predictor's cost exceeds this (0.5: the
         midpoint of the 0/1 cost; the paper's code used 0.01 on an MSE predictor)
     :param barrier_start_labels: labels of the imagination's start states, the replayed posteriors: ``"real"`` their
@@ -252,7 +287,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         a real label can mark unsafe a posterior the model cannot tell from a safe one. In ``benchmarks/learn_smoke.py``
         (margin 0.1, alpha 0.2, barrier learning rate 1e-3) both scores reached 0.9 on 4 of 6 seeds with ``"real"``
         and on 1 of 4 with ``"predicted"``
-    :param cost_limit: per-episode cost limit ``d`` of the Lagrangian mode (Safety Gym: 25)
+    :param cost_limit: per-episode cost limit ``d`` of the Lagrangian mode and of ``barrier_scale="cost"`` (Safety
+        Gym: 25)
     :param episode_length: agent steps per episode, to turn ``cost_limit`` into a per-step budget (1000; 500 with
         ``ActionRepeat(env, 2)`` on the 1000-step tasks)
     :param lagrangian_learning_rate: step size of the multiplier's projected gradient ascent on
@@ -525,27 +561,21 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         barrier_gradient_steps: int,
         barrier_decrease_margin: float | None,
     ) -> None:
-        if safety_mode not in SAFETY_MODES:
-            raise ValueError(f"Unknown safety_mode {safety_mode!r}: choose one of {', '.join(SAFETY_MODES)}.")
-        if cost_loss not in COST_LOSSES:
-            raise ValueError(f"Unknown cost_loss {cost_loss!r}: choose 'bce' (class-weighted) or 'mse' (the paper).")
-        if barrier_start_labels not in BARRIER_START_LABELS:
+        check_choices(
+            {
+                "safety_mode": safety_mode,
+                "cost_loss": cost_loss,
+                "barrier_start_labels": barrier_start_labels,
+                "barrier_scale": barrier_scale,
+                "barrier_next_state": barrier_next_state,
+                "precision": precision,
+            }
+        )
+        if barrier_scale == "cost" and safety_mode != "barrier":
             raise ValueError(
-                f"Unknown barrier_start_labels {barrier_start_labels!r}: choose 'real' (the replayed cost) or "
-                f"'predicted' (the safety predictor, as on imagined latents)."
+                f"barrier_scale='cost' adapts the barrier's weight in the actor's loss, which only safety_mode='barrier' "
+                f"has, and safety_mode is {safety_mode!r}: use safety_mode='barrier', or barrier_scale='constant'."
             )
-        if barrier_scale not in BARRIER_SCALES:
-            raise ValueError(
-                f"Unknown barrier_scale {barrier_scale!r}: choose 'constant' (beta alone, the paper) or 'return' "
-                "(beta times the imagined returns' running spread)."
-            )
-        if barrier_next_state not in BARRIER_NEXT_STATES:
-            raise ValueError(
-                f"Unknown barrier_next_state {barrier_next_state!r}: choose 'sample' (the sampled imagined latent) or "
-                "'expected' (E(s_t | s_{t-1}), the prior's mean, as eq. eq:barrier writes the decrease condition)."
-            )
-        if precision not in PRECISIONS:
-            raise ValueError(f"Unknown precision {precision!r}: choose one of {', '.join(PRECISIONS)}.")
         coefs = list(barrier_coefs)
         if len(coefs) != 3 or any(not np.isfinite(coef) or coef < 0 for coef in coefs):
             raise ValueError(f"barrier_coefs must be three finite non-negative weights (safe, decrease, unsafe), got {coefs}.")
@@ -930,10 +960,13 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 world_model.predict_reward(features[1:]), policy.critic_target(features), discounts, self.gae_lambda
             )
             cost_returns = imagined_cost_rate = None
-            if lagrangian:
-                imagined_costs = self.predict_cost(features[1:]) * self._unsafe_step_cost(costs)
-                cost_returns = lambda_return(imagined_costs, policy.cost_critic_target(features), discounts, self.gae_lambda)
+            if lagrangian or self.barrier_scale == "cost":
+                # Only the Lagrangian's cost returns reach the actor; the barrier's multiplier reads a number.
+                cost_features = features[1:] if lagrangian else features[1:].detach()
+                imagined_costs = self.predict_cost(cost_features) * self._unsafe_step_cost(costs)
                 imagined_cost_rate = (weights * imagined_costs).sum() / weights.sum()
+            if lagrangian:
+                cost_returns = lambda_return(imagined_costs, policy.cost_critic_target(features), discounts, self.gae_lambda)
             policy_loss, metrics = actor_loss(
                 returns,
                 weights,
@@ -960,6 +993,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             self.return_scale = return_scale_update(self.return_scale, returns)
             barrier_weight = max(1.0, self.return_scale)
             metrics["return_scale"] = th.tensor(self.return_scale)
+        elif self.barrier_scale == "cost":
+            # The multiplier the last update left; this update's imagined cost rate moves it (:meth:`_train_behavior`).
+            barrier_weight = 1.0 + float(policy.lagrange_multiplier)
         return BehaviorLosses(
             policy_loss=policy_loss,
             safety_loss=safety_loss,

@@ -534,11 +534,17 @@ def test_barrier_gradient_steps_refit_the_barrier_alone(monkeypatch):
             assert th.equal(parameter, after_three[name]), name
 
 
-@pytest.mark.parametrize("barrier_scale,spread,weight", [("constant", 4.0, 1.0), ("return", 4.0, 4.0), ("return", 0.25, 1.0)])
-def test_barrier_scale_weighs_the_barrier_term_by_the_return_spread(barrier_scale, spread, weight, monkeypatch):
+@pytest.mark.parametrize(
+    "barrier_scale,spread,multiplier,weight",
+    [("constant", 4.0, 3.0, 1.0), ("return", 4.0, 3.0, 4.0), ("return", 0.25, 3.0, 1.0), ("cost", 4.0, 3.0, 4.0)],
+)
+def test_barrier_scale_weighs_the_barrier_term_by_the_return_spread_or_the_multiplier(
+    barrier_scale, spread, multiplier, weight, monkeypatch
+):
     model = LatentBarrierAgent("MlpPolicy", AlwaysUnsafeDotEnv(), barrier_scale=barrier_scale, seed=0, **TINY)
     model.learn(60)
     monkeypatch.setattr(agent_module, "return_scale_update", lambda scale, returns: spread)
+    model.policy.lagrange_multiplier.fill_(multiplier)
     terms: dict[str, th.Tensor] = {}
     actor_losses: list[th.Tensor] = []
 
@@ -565,6 +571,27 @@ def test_barrier_scale_weighs_the_barrier_term_by_the_return_spread(barrier_scal
     assert float(terms["barrier"]) > 0.0
     th.testing.assert_close(loss, terms["policy"] + weight * terms["barrier"])
     assert ("return_scale" in metrics) == (barrier_scale == "return")
+    assert ("lagrange_multiplier" in metrics) == (barrier_scale == "cost")
+
+
+def test_cost_scale_moves_its_multiplier_on_the_imagined_cost_rate_and_saves_it(tmp_path, monkeypatch):
+    model = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(), barrier_scale="cost", lagrangian_learning_rate=0.5, seed=0, **TINY
+    )
+    model.learn(60)
+    model.policy.lagrange_multiplier.fill_(2.0)
+    metrics = model.train_step(model.replay_buffer.sample(model.batch_size))
+    rate = float(metrics["imagined_cost_rate"])
+    expected = max(0.0, 2.0 + 0.5 * (rate / (1.0 - model.gamma) - model._cost_budget))
+    assert float(metrics["lagrange_multiplier"]) == pytest.approx(expected)
+    assert float(model.policy.lagrange_multiplier) == pytest.approx(expected)
+    assert expected != pytest.approx(2.0)  # the step moved it
+    # No cost critic: the actor pays for cost only through the barrier.
+    assert "cost_critic_loss" not in metrics and "imagined_cost_return" not in metrics
+    model.save(tmp_path / "agent")
+    loaded = LatentBarrierAgent.load(tmp_path / "agent", env=AlwaysUnsafeDotEnv())
+    assert loaded.barrier_scale == "cost"
+    assert float(loaded.policy.lagrange_multiplier) == pytest.approx(expected)
 
 
 def test_return_scale_is_learned_and_saved_with_the_model(tmp_path):
