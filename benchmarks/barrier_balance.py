@@ -11,8 +11,9 @@ NaN only where every batch left it undefined):
 
 - ``actor_objective``: ``J``, the weighted imagined lambda-return, and ``barrier_loss``: ``beta . L_b``;
 - ``return_grad_norm``: the norm of the gradient ``-J`` (with the entropy bonus) sends into the actor's weights, and
-  ``barrier_grad_norm`` that of the barrier term (times ``max(1, S)`` with ``barrier_scale="return"``, ``1 + lambda`` with ``"cost"``), whose
-  decrease term reaches the actor through the imagined dynamics (zero outside the barrier mode);
+  ``barrier_grad_norm`` that of the barrier term (times ``max(1, S)`` with ``barrier_scale="return"``, ``1 + lambda``
+  with ``"cost"``), whose decrease term reaches the actor through the imagined dynamics (zero outside the barrier
+  mode);
   ``barrier_over_return``: their ratio, ``cosine``: the cosine between the two gradients;
 - ``return_spread``: the spread of the batch's lambda-returns between their 5th and 95th percentiles (DreamerV3's
   return scale before its running mean);
