@@ -499,6 +499,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         ]
         lines += claim_lines(result["runs"])
         lines += cost_stretch_lines(results, result["task"])
+        lines += train_log_lines(results, result["task"])
         lines += barrier_balance_lines(results, result["task"])
         lines += [runs_on_line(result["runs"]), ""]
         if result.get("unfinished"):
@@ -891,6 +892,60 @@ def cost_stretch_lines(results: Path, task: str) -> list[str]:
                     known = [value for value in column if value is not None]
                     cells.append(f"{round(statistics.fmean(known), 2) + 0.0:.2f}" if known else "-")
                 lines.append(f"| {label} | {len(runs)} | " + " | ".join(cells) + " |")
+            lines.append("")
+    return lines
+
+
+def train_log_files(results: Path, task: str) -> list[Path]:
+    """``benchmarks/train_log_means.py``'s JSON files of a task: ``train_log_means_<Task>.json`` and ``..._<Task>_*.json``."""
+    return sorted(
+        path
+        for path in results.glob(f"train_log_means_{task}*.json")
+        if path.name == f"train_log_means_{task}.json" or path.name.startswith(f"train_log_means_{task}_")
+    )
+
+
+def train_log_lines(results: Path, task: str) -> list[str]:
+    """
+    Logged training quantities per stretch of env steps (``benchmarks/train_log_means.py``): for each file and key, a
+    table with a row per label of the runs whose budget is the last stretch's end, each cell the mean over those runs'
+    seeds of the stretch's mean (``-`` where no seed logged the key there). The command is rebuilt from the file.
+    """
+    lines: list[str] = []
+    for path in train_log_files(results, task):
+        means = json.loads(path.read_text())
+        ends = [int(end) for end in means["stretches"]]
+        budget = ends[-1]
+        labels = list(dict.fromkeys(record["label"] for record in means["runs"]))
+        command = (
+            f"`python benchmarks/train_log_means.py --task {task} --labels {' '.join(labels)} --keys "
+            f"{' '.join(means['keys'])} --stretches {' '.join(map(str, ends))} --json benchmarks/results/{path.name}`"
+        )
+        runs = [record for record in means["runs"] if record["budget"] == budget]
+        if not runs:
+            continue
+        stretches = [f"{start:,}-{end:,}" for start, end in zip([0, *ends[:-1]], ends, strict=True)]
+        lines += [
+            f"Logged in training by the {budget:,}-step runs: per stretch of env steps, the mean over the stretch's log "
+            f"rows, then over seeds ({command}; -: not logged there).",
+            "",
+        ]
+        for key in means["keys"]:
+            lines += [
+                f"`{key}`:",
+                "",
+                "| runs | seeds | " + " | ".join(stretches) + " |",
+                "| --- | ---: |" + " ---: |" * len(stretches),
+            ]
+            for label in labels:
+                seeds = [record["means"][key] for record in runs if record["label"] == label]
+                if not seeds:
+                    continue
+                cells = []
+                for column in zip(*seeds, strict=True):
+                    known = [value for value in column if value is not None]
+                    cells.append(f"{round(statistics.fmean(known), 3) + 0.0:.3f}" if known else "-")
+                lines.append(f"| {label} | {len(seeds)} | " + " | ".join(cells) + " |")
             lines.append("")
     return lines
 

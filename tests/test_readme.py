@@ -519,6 +519,36 @@ def test_cost_stretches_split_each_run_s_training_cost_by_steps(tmp_path):
     assert readme_results.cost_stretch_lines(tmp_path, "PointGoal2") == []
 
 
+def test_train_log_tables_average_each_stretch_over_the_seeds_of_the_full_budget(tmp_path):
+    def record(label, seed, budget, entropy):
+        return {"label": label, "seed": seed, "budget": budget, "means": {"train/entropy": entropy}}
+
+    means = {
+        "task": "PointGoal1",
+        "stretches": [1000, 3000],
+        "keys": ["train/entropy"],
+        "runs": [
+            record("b", 0, 3000, [2.0, None]),
+            record("b", 1, 3000, [1.0, 0.5]),
+            record("a", 0, 3000, [0.25, -0.5]),
+            record("a", 0, 1000, [9.0, None]),  # a shorter budget: not in the table
+        ],
+    }
+    (tmp_path / "train_log_means_PointGoal1_x.json").write_text(json.dumps(means))
+    (tmp_path / "train_log_means_PointGoal10.json").write_text(json.dumps(means))  # another task's name
+    lines = readme_results.train_log_lines(tmp_path, "PointGoal1")
+    assert lines[0].startswith("Logged in training by the 3,000-step runs") and "`train/entropy`:" in lines
+    assert (
+        "`python benchmarks/train_log_means.py --task PointGoal1 --labels b a --keys train/entropy --stretches 1000 3000 "
+        "--json benchmarks/results/train_log_means_PointGoal1_x.json`" in lines[0]
+    )
+    assert "| runs | seeds | 0-1,000 | 1,000-3,000 |" in lines
+    rows = [line for line in lines if line.startswith(("| a", "| b"))]
+    assert rows == ["| b | 2 | 1.500 | 0.500 |", "| a | 1 | 0.250 | -0.500 |"]
+    assert readme_results.train_log_files(tmp_path, "PointGoal1") == [tmp_path / "train_log_means_PointGoal1_x.json"]
+    assert readme_results.train_log_lines(tmp_path, "PointGoal2") == []
+
+
 def test_barrier_balance_rows_average_each_checkpoint_step_over_the_runs_that_measured_it(tmp_path):
     def entry(step, scale):
         values = {key: scale for key, _ in readme_results.BALANCE_COLUMNS}
