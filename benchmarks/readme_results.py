@@ -832,6 +832,15 @@ def reward_stretch_means(readings: list[dict[str, Any] | None], ends: list[int])
     return means
 
 
+def seed_mean_row(label: str, seeds: list[list[float | None]], digits: int) -> str:
+    """A table row: the label, the seed count, and per column the mean over the seeds that have a value (``-``: none)."""
+    cells = []
+    for column in zip(*seeds, strict=True):
+        known = [value for value in column if value is not None]
+        cells.append(f"{round(statistics.fmean(known), digits) + 0.0:.{digits}f}" if known else "-")  # no -0.00
+    return f"| {label} | {len(seeds)} | " + " | ".join(cells) + " |"
+
+
 def cost_stretch_lines(results: Path, task: str) -> list[str]:
     """
     Where in training the cost was paid and the reward earned, per budget: the finished runs' training cost per env
@@ -886,12 +895,7 @@ def cost_stretch_lines(results: Path, task: str) -> list[str]:
                 "| runs | seeds | " + " | ".join(stretches) + " |",
                 "| --- | ---: |" + " ---: |" * len(stretches),
             ]
-            for label, runs in sorted(rewards.items()):
-                cells = []
-                for column in zip(*runs, strict=True):
-                    known = [value for value in column if value is not None]
-                    cells.append(f"{round(statistics.fmean(known), 2) + 0.0:.2f}" if known else "-")
-                lines.append(f"| {label} | {len(runs)} | " + " | ".join(cells) + " |")
+            lines += [seed_mean_row(label, runs, digits=2) for label, runs in sorted(rewards.items())]
             lines.append("")
     return lines
 
@@ -939,13 +943,8 @@ def train_log_lines(results: Path, task: str) -> list[str]:
             ]
             for label in labels:
                 seeds = [record["means"][key] for record in runs if record["label"] == label]
-                if not seeds:
-                    continue
-                cells = []
-                for column in zip(*seeds, strict=True):
-                    known = [value for value in column if value is not None]
-                    cells.append(f"{round(statistics.fmean(known), 3) + 0.0:.3f}" if known else "-")
-                lines.append(f"| {label} | {len(seeds)} | " + " | ".join(cells) + " |")
+                if seeds:
+                    lines.append(seed_mean_row(label, seeds, digits=3))
             lines.append("")
     return lines
 
