@@ -574,7 +574,7 @@ def test_barrier_scale_weighs_the_barrier_term_by_the_return_spread_or_the_multi
     assert ("lagrange_multiplier" in metrics) == (barrier_scale == "cost")
 
 
-def test_cost_scale_moves_its_multiplier_on_the_imagined_cost_rate_and_saves_it(tmp_path, monkeypatch):
+def test_cost_scale_moves_its_multiplier_on_the_imagined_cost_rate_and_saves_it(tmp_path):
     model = LatentBarrierAgent(
         "MlpPolicy", AlwaysUnsafeDotEnv(), barrier_scale="cost", lagrangian_learning_rate=0.5, seed=0, **TINY
     )
