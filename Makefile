@@ -4,6 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
+# pytest-xdist worker processes for the tests: one per core of a 2-core machine; 0 runs them in this process.
+PYTEST_WORKERS ?= 2
 
 .PHONY: install demo test test-all lint format type bench clean
 
@@ -21,10 +23,10 @@ demo: $(STAMP)
 	$(BIN)/python -m sb3_latent_barrier.demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow" -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m "not slow" -q -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 LINT_PATHS := sb3_latent_barrier envs_bullet tests benchmarks
 

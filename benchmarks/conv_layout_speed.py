@@ -5,14 +5,16 @@ their convolution weights and inputs channels-last (same values). This script me
 alternating the two layouts so that load on a shared machine hits both alike:
 
 - ``layers``: each convolution of the reference-size encoder and decoder alone (CNN depth 32, ``--frames`` frames
-  of 64 x 64), forward + backward under bf16 autocast, with its FLOP count (``FlopCounterMode``) and the achieved
-  GFLOP/s: what the convolutions reach here, beside ``peak_bf16_matmul_gflops``, a 2048^3 matmul in the same run;
+  of 64 x 64), forward + backward at ``--precision`` (bf16 autocast, or fp32; ``auto``: the agent's own choice, bf16
+  where the CPU has AMX / AVX-512 BF16), with its FLOP count (``FlopCounterMode``) and the achieved GFLOP/s: what the
+  convolutions reach here, beside ``peak_bf16_matmul_gflops`` / ``peak_fp32_matmul_gflops``, matmuls in the same run;
 - ``update``: one whole ``train_step`` of the reference-size agent of ``benchmarks/update_throughput.py`` with both
   modules switched between the layouts.
 
 Usage::
 
     python benchmarks/conv_layout_speed.py --threads 2 --json benchmarks/results/conv_layout_speed.json
+    python benchmarks/conv_layout_speed.py --threads 2 --precision fp32 --json /tmp/conv_layout_speed_fp32.json
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import update_throughput
 from machine import cpu_model, load_average, report
+from sb3_latent_barrier.agent import PRECISIONS, bf16_supported
 from sb3_latent_barrier.world_model import ConvDecoder, ConvEncoder, normalize_image
 
 LAYOUTS = ("nchw", "channels_last")
@@ -104,8 +107,8 @@ def reference_layers(depth: int = 32) -> list[tuple[str, nn.Module, tuple[int, i
     return layers
 
 
-def time_layers(frames: int, repeats: int) -> dict[str, dict]:
-    """Forward + backward of each convolution, bf16 autocast, in both layouts, alternating."""
+def time_layers(frames: int, repeats: int, bf16: bool = True) -> dict[str, dict]:
+    """Forward + backward of each convolution, under bf16 autocast or in fp32, in both layouts, alternating."""
     results: dict[str, dict] = {}
     for name, conv, shape in reference_layers():
         inputs = {layout: th.randn(frames, *shape) for layout in LAYOUTS}
@@ -117,7 +120,7 @@ def time_layers(frames: int, repeats: int) -> dict[str, dict]:
         def step(layout: str, conv: nn.Module = conv, inputs: dict = inputs) -> None:
             _set_layout(conv, layout)
             conv.zero_grad(set_to_none=True)  # a gradient of the other layout would be accumulated into
-            with th.autocast("cpu", dtype=th.bfloat16):
+            with th.autocast("cpu", dtype=th.bfloat16, enabled=bf16):
                 output = conv(inputs[layout])
             output.backward(th.ones_like(output))
 
@@ -141,10 +144,10 @@ def time_layers(frames: int, repeats: int) -> dict[str, dict]:
     return results
 
 
-def time_update(repeats: int, seed: int) -> dict[str, list[float]]:
+def time_update(repeats: int, seed: int, precision: str = "auto") -> dict[str, list[float]]:
     """One reference-size ``train_step`` with the encoder and decoder in each layout, alternating."""
     size = update_throughput.SIZES["reference"]
-    model = update_throughput.build_agent(update_throughput.ImageEnv(), size, "auto", seed)
+    model = update_throughput.build_agent(update_throughput.ImageEnv(), size, precision, seed)
     samples = update_throughput.synthetic_samples(size["batch_size"], size["sequence_length"], 2, model.device, seed=seed)
     world_model = model.policy.world_model
     modules: list[nn.Module] = [world_model.encoder, world_model.decoder]
@@ -163,20 +166,27 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--frames", type=int, default=1600, help="frames per layer call (32 x 50, the reference batch)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats of each layout")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto", help="as the agent's precision argument")
     parser.add_argument("--skip-update", action="store_true", help="time the layers only")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.frames < 1 or args.repeats < 1 or args.threads < 1:
         parser.error("--frames, --repeats and --threads must be >= 1")
     th.set_num_threads(args.threads)
-    results: dict = {"load_average_at_start": load_average(), "layers": time_layers(args.frames, args.repeats)}
+    bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_supported(th.device("cpu")))
+    results: dict = {
+        "load_average_at_start": load_average(),
+        "bf16_autocast": bf16,
+        "layers": time_layers(args.frames, args.repeats, bf16),
+    }
     if not args.skip_update:
-        results["update"] = time_update(args.repeats, args.seed)
+        results["update"] = time_update(args.repeats, args.seed, args.precision)
         medians = {layout: statistics.median(values) for layout, values in results["update"].items()}
         results["update_speedup"] = medians["nchw"] / medians["channels_last"]
     results.update(update_throughput.peak_bf16_entries(th.device("cpu"), args.repeats))
+    results["peak_fp32_matmul_gflops"] = update_throughput.peak_matmul_gflops(th.float32, th.device("cpu"), args.repeats)
     results["machine"] = {"cpu_model": cpu_model(), "torch_threads": args.threads, "torch_version": th.__version__}
-    results["settings"] = {"frames": args.frames, "repeats": args.repeats, "seed": args.seed}
+    results["settings"] = {"frames": args.frames, "repeats": args.repeats, "seed": args.seed, "precision": args.precision}
     results["command"] = " ".join(["python", "benchmarks/conv_layout_speed.py", *(argv if argv is not None else sys.argv[1:])])
     report(results, args.json)
     return results

@@ -19,7 +19,9 @@ deter 200, stoch 30, hidden 200, CNN depth 32, so embedding 1024; ``default``: t
   to show what glibc's default costs.
 
 Once per run: ``peak_bf16_matmul_gflops`` / ``peak_fp32_matmul_gflops`` (2048^3 matmuls, median of a few; the bf16
-one on 512^3 where the CPU lacks AMX / AVX-512 BF16, as ``peak_bf16_matmul_size`` records), and
+one on 512^3 where the CPU lacks AMX / AVX-512 BF16, as ``peak_bf16_matmul_size`` records); the headline
+``achieved_gflops`` over each: ``achieved_over_peak_bf16``, and ``achieved_over_peak`` over the peak of the precision
+the update ran in (fp32 where the CPU lacks fast bf16, where the bf16 ratio exceeds 1); and
 ``learn_env_steps_per_s``: the whole ``learn()`` loop on ``SafetyBullet/PointGoal1-v0`` (action repeat 2, package
 default sizes and precision). The replay buffer is first filled with ``learning_starts`` random steps (untimed),
 then ``--learn-steps`` agent steps are timed at the train ratio of ``--train-freq`` / ``--gradient-steps``
@@ -480,6 +482,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         },
         **peaks,
         "achieved_over_peak_bf16": headline["achieved_gflops"] / peaks["peak_bf16_matmul_gflops"],
+        # against the peak of the precision the update ran in: on a CPU without fast bf16 the update runs in fp32,
+        # and its ratio to the (slow) bf16 peak is above 1
+        "achieved_over_peak": headline["achieved_gflops"]
+        / peaks["peak_bf16_matmul_gflops" if headline["bf16_autocast"] else "peak_fp32_matmul_gflops"],
         **learn,
         "settings": {
             "repeats": args.repeats,

@@ -68,6 +68,8 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
     assert math.isclose(
         results["achieved_over_peak_bf16"], results["achieved_gflops"] / results["peak_bf16_matmul_gflops"], rel_tol=1e-9
     )
+    peak = results["peak_bf16_matmul_gflops" if results["machine"]["bf16_autocast"] else "peak_fp32_matmul_gflops"]
+    assert math.isclose(results["achieved_over_peak"], results["achieved_gflops"] / peak, rel_tol=1e-9)
     assert results["tiny"] is True
     # bf16 is timed on a smaller matmul where the CPU has no fast bf16 (one 2048^3 takes minutes there)
     assert results["peak_bf16_matmul_size"] == (2048 if bf16_supported(th.device("cpu")) else 512)
@@ -175,14 +177,17 @@ def test_decoder_speed_benchmark_writes_its_json(tmp_path):
     assert "update" not in results
 
 
-def test_conv_layout_speed_benchmark_writes_its_json(tmp_path):
+@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+def test_conv_layout_speed_benchmark_writes_its_json(tmp_path, precision):
     """benchmarks/conv_layout_speed.py on the layers alone (schema and arithmetic, not speed)."""
     sys.path.insert(0, str(BENCHMARK.parent))
     import conv_layout_speed
 
     out = tmp_path / "conv_layout_speed.json"
-    results = conv_layout_speed.main(["--frames", "2", "--repeats", "2", "--skip-update", "--json", str(out)])
+    argv = ["--frames", "2", "--repeats", "2", "--skip-update", "--precision", precision, "--json", str(out)]
+    results = conv_layout_speed.main(argv)
     assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    assert results["bf16_autocast"] is (precision == "bf16") and results["settings"]["precision"] == precision
     assert list(results["layers"]) == ["encoder1", "encoder2", "encoder3", "encoder4", "decoder2", "decoder3", "decoder4"]
     # encoder1 at 2 frames: a 3 -> 32 channel 4 x 4 convolution onto 31 x 31, forward and weight gradient only
     assert math.isclose(results["layers"]["encoder1"]["gflop_forward_backward"], 2 * 2 * 2 * 31 * 31 * 32 * 3 * 16 / 1e9)
@@ -192,7 +197,7 @@ def test_conv_layout_speed_benchmark_writes_its_json(tmp_path):
         assert math.isclose(row["speedup"], medians["nchw"] / medians["channels_last"])
         for layout, seconds in medians.items():
             assert math.isclose(row["gflops"][layout], row["gflop_forward_backward"] / seconds)
-    assert "update" not in results and results["peak_bf16_matmul_gflops"] > 0
+    assert "update" not in results and results["peak_bf16_matmul_gflops"] > 0 and results["peak_fp32_matmul_gflops"] > 0
 
 
 def test_conv_layout_switch_computes_the_same_and_restores_channels_last():
