@@ -1061,6 +1061,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         losses = self.behavior_losses(observed, costs)
         metrics, barrier_weight = losses.metrics, losses.barrier_weight
         detached, cost_returns = losses.features, losses.cost_returns
+        if losses.imagined_cost_rate is not None:
+            metrics["imagined_cost_rate"] = losses.imagined_cost_rate.detach()
+            if not bool(th.isfinite(losses.imagined_cost_rate)):
+                # It reaches no loss in the barrier mode, and max(0, nan) is 0: it would reset the multiplier.
+                self._refuse_update(metrics, what="imagined cost rate")
         actor_parameters = [*policy.actor.parameters(), *policy.barrier.parameters()]
         metrics["actor_grad_norm"] = self._optimize(
             policy.actor_optimizer, losses.policy_loss + barrier_weight * losses.safety_loss, actor_parameters, metrics
@@ -1099,7 +1104,6 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             )
             policy.lagrange_multiplier.fill_(multiplier)
             metrics["lagrange_multiplier"] = policy.lagrange_multiplier.detach().clone()
-            metrics["imagined_cost_rate"] = losses.imagined_cost_rate.detach()
         metrics["imagined_reward"] = losses.returns[0].mean().detach()
         return metrics
 

@@ -594,6 +594,22 @@ def test_cost_scale_moves_its_multiplier_on_the_imagined_cost_rate_and_saves_it(
     assert float(loaded.policy.lagrange_multiplier) == pytest.approx(expected)
 
 
+@pytest.mark.parametrize("safety_mode", ["barrier", "lagrangian"])
+def test_a_nonfinite_imagined_cost_rate_is_refused_before_the_multiplier_or_the_actor_moves(safety_mode, monkeypatch):
+    scale = {"barrier_scale": "cost"} if safety_mode == "barrier" else {}
+    model = LatentBarrierAgent("MlpPolicy", AlwaysUnsafeDotEnv(), safety_mode=safety_mode, seed=0, **scale, **TINY)
+    model.learn(60)
+    model.policy.lagrange_multiplier.fill_(2.0)
+    actor_before = [parameter.detach().clone() for parameter in model.policy.actor.parameters()]
+    monkeypatch.setattr(model, "predict_cost", lambda features: th.full(features.shape[:-1], float("nan")))
+    refused = r"Non-finite imagined cost rate at update \d+ \(terms: [^)]*imagined_cost_rate"
+    with pytest.raises(agent_module.NonFiniteUpdateError, match=refused):
+        model.train_step(model.replay_buffer.sample(model.batch_size))
+    assert float(model.policy.lagrange_multiplier) == 2.0
+    for before, parameter in zip(actor_before, model.policy.actor.parameters(), strict=True):
+        assert th.equal(before, parameter)
+
+
 def test_return_scale_is_learned_and_saved_with_the_model(tmp_path):
     model = LatentBarrierAgent("MlpPolicy", DotEnv("vector"), barrier_scale="return", seed=0, **TINY)
     assert model.return_scale is None
