@@ -171,6 +171,13 @@ def test_runs_on_line_says_which_machine_ran_which_runs():
         "Xeon (2 cores, 1 torch threads), then EPYC (2 cores, 1 torch threads, fp32): "
         "`latent_barrier-none@pixels` at 10,000 steps, seed 2."
     )
+    # CPUs of one model name told apart by the vector instructions the runs recorded
+    avx2 = {**epyc, "cpu_capability": "AVX2"}
+    runs.append({**_run("latent_barrier", "barrier", "pixels", 0.1, 1.0, 1.0, seed=3), "machine": avx2})
+    assert (
+        ". EPYC (AVX2, 2 cores, 1 torch threads, fp32): `latent_barrier-barrier@pixels` at 10,000 steps, seed 3. "
+        in readme_results.runs_on_line(runs)
+    )
 
 
 def test_only_the_suites_task_files_make_the_safety_benchmark_section(tmp_path):

@@ -496,6 +496,7 @@ def test_the_machine_record_names_the_precision_the_updates_ran_in() -> None:
     assert safety_suite.model_precision(SimpleNamespace()) == "fp32"  # the model-free baselines
     record = safety_suite.machine_record(th.device("cpu"), "bf16")
     assert record["precision"] == "bf16" and record["device"] == "cpu" and "gpu" not in record
+    assert record["cpu_capability"] == th.backends.cpu.get_cpu_capability()  # e.g. AVX2 or AVX512
 
 
 def test_cost_regret_so_far_reads_runs_at_equal_steps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
