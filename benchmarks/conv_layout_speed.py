@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import update_throughput
 from machine import cpu_model, load_average, report
-from sb3_latent_barrier.agent import PRECISIONS, bf16_supported
+from sb3_latent_barrier.agent import PRECISIONS, uses_bf16
 from sb3_latent_barrier.world_model import ConvDecoder, ConvEncoder, normalize_image
 
 LAYOUTS = ("nchw", "channels_last")
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.frames < 1 or args.repeats < 1 or args.threads < 1:
         parser.error("--frames, --repeats and --threads must be >= 1")
     th.set_num_threads(args.threads)
-    bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_supported(th.device("cpu")))
+    bf16 = uses_bf16(args.precision, th.device("cpu"))
     results: dict = {
         "load_average_at_start": load_average(),
         "bf16_autocast": bf16,

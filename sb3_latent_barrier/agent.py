@@ -159,6 +159,11 @@ def bf16_supported(device: th.device) -> bool:
     return False
 
 
+def uses_bf16(precision: str, device: th.device) -> bool:
+    """Whether ``precision`` (one of :data:`PRECISIONS`) runs the updates under bf16 autocast on ``device``."""
+    return precision == "bf16" or (precision == "auto" and bf16_supported(device))
+
+
 class BehaviorLosses(NamedTuple):
     """The terms of one behaviour update on imagined trajectories (:meth:`LatentBarrierAgent.behavior_losses`)."""
 
@@ -622,7 +627,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             **self.policy_kwargs,
         }
         super()._setup_model()
-        self.use_bf16 = self.precision == "bf16" or (self.precision == "auto" and bf16_supported(self.device))
+        self.use_bf16 = uses_bf16(self.precision, self.device)
         if self.retain_cpu_memory and self.device.type == "cpu":
             retain_freed_memory()
         if self.torch_compile and self.device.type == "cpu":
