@@ -11,7 +11,8 @@ deter 200, stoch 30, hidden 200, CNN depth 32, so embedding 1024; ``default``: t
   ones, at the default precision (``precision="auto"``: bf16 autocast where the CPU has AMX / AVX-512 BF16);
 - ``s_per_update_fp32``: the same with ``precision="fp32"``;
 - ``policy_step_ms``: one env step of inference at batch 1 (``policy.step``: encode + RSSM + actor, no_grad),
-  the median over ``--policy-steps`` calls;
+  the median over ``--policy-steps`` calls; ``policy_step_mflop``: its work, counted by ``FlopCounterMode``, and
+  ``policy_step_gflops`` the rate it runs at (``--policy-profile`` writes torch.profiler's table of those calls);
 - ``replay_bytes_per_step``: ``model.replay_buffer.bytes_per_step``;
 - ``minor_page_faults_per_update`` and ``kernel_s_per_update``: the process's minor page faults and system CPU
   seconds (``getrusage``) over the timed default-precision updates, per update. The agent keeps freed memory in
@@ -67,6 +68,7 @@ from machine import cpu_model, load_average, report
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.agent import bf16_supported
 from sb3_latent_barrier.buffers import SequenceSamples
+from sb3_latent_barrier.policies import LatentState
 
 #: The reference implementation's update, measured on this machine kind (``../shared/DESIGN.md``).
 REFERENCE = {
@@ -206,6 +208,37 @@ def time_updates(model: LatentBarrierAgent, samples: SequenceSamples, warmup: in
     return [_timed(lambda: model.train_step(samples), model.device) for _ in range(repeats)]
 
 
+def _policy_step_inputs(model: LatentBarrierAgent) -> tuple[th.Tensor, LatentState, th.Tensor]:
+    """One fixed random frame at batch 1, the initial latent state and an ``episode_start`` of 0."""
+    generator = th.Generator().manual_seed(1)
+    observations = th.randint(0, 256, (1, 3, 64, 64), generator=generator, dtype=th.uint8).to(model.device)
+    return observations, model.policy.initial_state(1), th.zeros(1)
+
+
+def _run_policy_steps(model: LatentBarrierAgent, calls: int, skip: int = 0) -> list[float]:
+    """``calls`` calls of ``policy.step`` at batch 1 in eval mode under no_grad, carrying the latent state.
+
+    :param model: the agent
+    :param calls: calls made
+    :param skip: the first calls left out of the returned times
+    :return: the seconds of each call after the first ``skip``
+    """
+    policy = model.policy
+    policy.set_training_mode(False)
+    observations, state, episode_start = _policy_step_inputs(model)
+    times = []
+    with th.no_grad():
+        for call in range(calls):
+            start = time.perf_counter()
+            action, rssm_state = policy.step(observations, state, episode_start)
+            _synchronize(model.device)
+            if call >= skip:
+                times.append(time.perf_counter() - start)
+            state = type(state)(rssm_state.deter, rssm_state.stoch, action)
+    policy.set_training_mode(True)
+    return times
+
+
 def time_policy_step(model: LatentBarrierAgent, calls: int) -> float:
     """Median milliseconds of one ``policy.step`` at batch 1, carrying the latent state (after 10 untimed calls).
 
@@ -213,23 +246,34 @@ def time_policy_step(model: LatentBarrierAgent, calls: int) -> float:
     :param calls: timed calls
     :return: milliseconds per call
     """
-    policy = model.policy
-    policy.set_training_mode(False)
-    generator = th.Generator().manual_seed(1)
-    observations = th.randint(0, 256, (1, 3, 64, 64), generator=generator, dtype=th.uint8).to(model.device)
-    state = policy.initial_state(1)
-    episode_start = th.zeros(1)
-    times = []
-    with th.no_grad():
-        for call in range(calls + 10):
-            start = time.perf_counter()
-            action, rssm_state = policy.step(observations, state, episode_start)
-            _synchronize(model.device)
-            if call >= 10:
-                times.append(time.perf_counter() - start)
-            state = type(state)(rssm_state.deter, rssm_state.stoch, action)
-    policy.set_training_mode(True)
-    return statistics.median(times) * 1e3
+    return statistics.median(_run_policy_steps(model, calls + 10, skip=10)) * 1e3
+
+
+def count_policy_step_mflop(model: LatentBarrierAgent) -> float:
+    """MFLOP of one ``policy.step`` at batch 1 (encode + RSSM + actor), counted by ``FlopCounterMode``.
+
+    :param model: the agent
+    :return: MFLOP per call
+    """
+    counter = FlopCounterMode(display=False)
+    with counter:
+        _run_policy_steps(model, 1)
+    return counter.get_total_flops() / 1e6
+
+
+def write_policy_profile(model: LatentBarrierAgent, calls: int, path: Path, rows: int = 25) -> None:
+    """Profile ``calls`` calls of ``policy.step`` at batch 1 and write torch.profiler's table, by self CPU time.
+
+    :param model: the agent
+    :param calls: calls profiled
+    :param path: where the table goes
+    :param rows: operators listed
+    """
+    with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU], record_shapes=False) as profiler:
+        _run_policy_steps(model, calls)
+    table = profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"{calls} calls of policy.step at batch 1 (no_grad)\n" + table + "\n")
 
 
 def peak_matmul_gflops(dtype: th.dtype, device: th.device, repeats: int, size: int = PEAK_MATMUL_SIZE) -> float:
@@ -296,6 +340,9 @@ def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> d
     if args.profile is not None and name == args.size_names[0]:
         write_profile(model, samples, args.profile)
     policy_step_ms = time_policy_step(model, args.policy_steps)
+    policy_step_mflop = count_policy_step_mflop(model)
+    if args.policy_profile is not None and name == args.size_names[0]:
+        write_policy_profile(model, args.policy_steps, args.policy_profile)
     bytes_per_step = model.replay_buffer.bytes_per_step
     use_bf16 = bool(model.use_bf16)
     del model
@@ -317,6 +364,8 @@ def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> d
         "achieved_gflops": achieved,
         "achieved_gflops_fp32": gflop / s_per_update_fp32,
         "policy_step_ms": policy_step_ms,
+        "policy_step_mflop": policy_step_mflop,
+        "policy_step_gflops": policy_step_mflop / policy_step_ms,  # MFLOP per ms
         "replay_bytes_per_step": bytes_per_step,
         "retain_cpu_memory": retain,
         "minor_page_faults_per_update": (usage_after.ru_minflt - usage_before.ru_minflt) / updates,
@@ -419,6 +468,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="also profile one update of the first size (torch.profiler) and write the table here",
     )
+    parser.add_argument(
+        "--policy-profile",
+        type=Path,
+        default=None,
+        help="also profile --policy-steps calls of policy.step of the first size (torch.profiler) and write the table here",
+    )
     parser.add_argument("--tiny", action="store_true", help="batch 2 x 8, tiny nets, 1 repeat: for the tests")
     parser.add_argument(
         "--default-allocator",
@@ -475,6 +530,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "gflop_per_update",
                 "achieved_gflops",
                 "policy_step_ms",
+                "policy_step_mflop",
+                "policy_step_gflops",
                 "replay_bytes_per_step",
                 "minor_page_faults_per_update",
                 "kernel_s_per_update",

@@ -32,6 +32,8 @@ TOP_LEVEL_NUMBERS = (
     "peak_bf16_matmul_gflops",
     "peak_fp32_matmul_gflops",
     "policy_step_ms",
+    "policy_step_mflop",
+    "policy_step_gflops",
     "learn_env_steps_per_s",
     "replay_bytes_per_step",
 )
@@ -42,6 +44,8 @@ SIZE_NUMBERS = (
     "achieved_gflops",
     "achieved_gflops_fp32",
     "policy_step_ms",
+    "policy_step_mflop",
+    "policy_step_gflops",
     "replay_bytes_per_step",
     "speedup_vs_reference",
     "speedup_fp32_vs_reference",
@@ -55,9 +59,12 @@ def _positive_finite(value: object) -> bool:
 
 def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
     """Every documented figure is present, finite and positive, and the derived ones follow from the measured ones."""
-    out = tmp_path / "update_throughput.json"
+    out, policy_profile = tmp_path / "update_throughput.json", tmp_path / "policy_profile.txt"
     completed = subprocess.run(
-        [sys.executable, str(BENCHMARK), "--tiny", "--json", str(out)], capture_output=True, text=True, timeout=120
+        [sys.executable, str(BENCHMARK), "--tiny", "--json", str(out), "--policy-profile", str(policy_profile)],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert completed.returncode == 0, completed.stderr[-3000:]
     results = json.loads(out.read_text())
@@ -85,6 +92,7 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
         assert math.isclose(
             entry["achieved_gflops_fp32"], entry["gflop_per_update"] / entry["s_per_update_fp32"], rel_tol=1e-9
         )
+        assert math.isclose(entry["policy_step_gflops"], entry["policy_step_mflop"] / entry["policy_step_ms"], rel_tol=1e-9)
         reference = entry["reference"]
         assert (reference["s_per_update"], reference["gflop_per_update"]) == (9.05, 564.0)
         assert math.isclose(entry["speedup_vs_reference"], 9.05 / entry["s_per_update"], rel_tol=1e-9)
@@ -94,8 +102,13 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
         assert entry["retain_cpu_memory"] is True
     # The longer horizon of the reference sizes is more work on the same nets and batch.
     assert results["sizes"]["reference"]["gflop_per_update"] > results["sizes"]["default"]["gflop_per_update"]
-    for key in ("s_per_update", "gflop_per_update", "policy_step_ms"):
+    for key in ("s_per_update", "gflop_per_update", "policy_step_ms", "policy_step_mflop", "policy_step_gflops"):
         assert results[key] == results["sizes"]["reference"][key]
+    # acting is the same nets at both sizes (they differ in the update's horizon only)
+    assert math.isclose(results["sizes"]["default"]["policy_step_mflop"], results["policy_step_mflop"], rel_tol=1e-9)
+    # the profile of the headline size's acting: its 20 calls (--tiny) and the encoder's convolutions
+    table = policy_profile.read_text()
+    assert table.startswith("20 calls of policy.step at batch 1") and "convolution" in table
 
     learn = results["learn_config"]
     assert learn["env_id"] == "SafetyBullet/PointGoal1-v0"
