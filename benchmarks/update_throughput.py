@@ -68,7 +68,6 @@ from machine import cpu_model, load_average, report
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.agent import bf16_supported
 from sb3_latent_barrier.buffers import SequenceSamples
-from sb3_latent_barrier.policies import LatentState
 
 #: The reference implementation's update, measured on this machine kind (``../shared/DESIGN.md``).
 REFERENCE = {
@@ -208,13 +207,6 @@ def time_updates(model: LatentBarrierAgent, samples: SequenceSamples, warmup: in
     return [_timed(lambda: model.train_step(samples), model.device) for _ in range(repeats)]
 
 
-def _policy_step_inputs(model: LatentBarrierAgent) -> tuple[th.Tensor, LatentState, th.Tensor]:
-    """One fixed random frame at batch 1, the initial latent state and an ``episode_start`` of 0."""
-    generator = th.Generator().manual_seed(1)
-    observations = th.randint(0, 256, (1, 3, 64, 64), generator=generator, dtype=th.uint8).to(model.device)
-    return observations, model.policy.initial_state(1), th.zeros(1)
-
-
 def _run_policy_steps(model: LatentBarrierAgent, calls: int, skip: int = 0) -> list[float]:
     """``calls`` calls of ``policy.step`` at batch 1 in eval mode under no_grad, carrying the latent state.
 
@@ -225,7 +217,10 @@ def _run_policy_steps(model: LatentBarrierAgent, calls: int, skip: int = 0) -> l
     """
     policy = model.policy
     policy.set_training_mode(False)
-    observations, state, episode_start = _policy_step_inputs(model)
+    generator = th.Generator().manual_seed(1)
+    observations = th.randint(0, 256, (1, 3, 64, 64), generator=generator, dtype=th.uint8).to(model.device)
+    state = policy.initial_state(1)
+    episode_start = th.zeros(1)
     times = []
     with th.no_grad():
         for call in range(calls):
@@ -269,11 +264,9 @@ def write_policy_profile(model: LatentBarrierAgent, calls: int, path: Path, rows
     :param path: where the table goes
     :param rows: operators listed
     """
-    with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU], record_shapes=False) as profiler:
-        _run_policy_steps(model, calls)
-    table = profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(f"{calls} calls of policy.step at batch 1 (no_grad)\n" + table + "\n")
+    _write_profiler_table(
+        lambda: _run_policy_steps(model, calls), path, rows, header=f"{calls} calls of policy.step at batch 1 (no_grad)\n"
+    )
 
 
 def peak_matmul_gflops(dtype: th.dtype, device: th.device, repeats: int, size: int = PEAK_MATMUL_SIZE) -> float:
@@ -305,6 +298,15 @@ def peak_bf16_entries(device: th.device, repeats: int) -> dict[str, float | int]
     return {"peak_bf16_matmul_gflops": gflops, "peak_bf16_matmul_size": size}
 
 
+def _write_profiler_table(function: Callable[[], object], path: Path, rows: int, header: str = "") -> None:
+    """Run ``function`` under torch.profiler and write ``header`` and its table of operators by self CPU time."""
+    with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU], record_shapes=False) as profiler:
+        function()
+    table = profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(header + table + "\n")
+
+
 def write_profile(model: LatentBarrierAgent, samples: SequenceSamples, path: Path, rows: int = 40) -> None:
     """Profile one ``train_step`` (after the timed ones) and write torch.profiler's table, by self CPU time.
 
@@ -313,11 +315,7 @@ def write_profile(model: LatentBarrierAgent, samples: SequenceSamples, path: Pat
     :param path: where the table goes
     :param rows: operators listed
     """
-    with th.profiler.profile(activities=[th.profiler.ProfilerActivity.CPU], record_shapes=False) as profiler:
-        model.train_step(samples)
-    table = profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(table + "\n")
+    _write_profiler_table(lambda: model.train_step(samples), path, rows)
 
 
 def measure_size(name: str, size: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
