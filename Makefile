@@ -38,7 +38,7 @@ format: $(STAMP)
 	$(BIN)/ruff format $(LINT_PATHS)
 
 type: $(STAMP)
-	$(BIN)/mypy sb3_latent_barrier envs_bullet
+	$(BIN)/mypy sb3_latent_barrier envs_bullet benchmarks
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_throughput.py --json benchmarks/results/env_throughput.json

@@ -98,7 +98,7 @@ def balance(model: LatentBarrierAgent, batches: int, seed: int) -> dict[str, flo
     """The means over ``batches`` replayed batches of the quantities in the module's docstring."""
     np.random.seed(seed)
     th.manual_seed(seed)
-    actor_parameters = list(model.policy.actor.parameters())
+    actor_parameters: list[th.Tensor] = list(model.policy.actor.parameters())
     rows: list[dict[str, float]] = []
     model.policy.set_training_mode(True)
     for _ in range(batches):

@@ -20,6 +20,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import sys
 import time
@@ -61,6 +62,7 @@ def _nchw_encoder_forward(self: ConvEncoder, images: th.Tensor) -> th.Tensor:
 def _nchw_decoder_forward(self: ConvDecoder, features: th.Tensor) -> th.Tensor:
     hidden = self.input_layer(features)
     first = self.net[0]
+    assert isinstance(first, nn.ConvTranspose2d) and first.bias is not None
     _, out_channels, kernel, _ = first.weight.shape
     spatial = th.matmul(hidden, first.weight.flatten(1)).view(-1, out_channels, kernel, kernel)
     return self.net[1:](spatial + first.bias.view(1, -1, 1, 1))
@@ -101,9 +103,9 @@ def reference_layers(depth: int = 32) -> list[tuple[str, nn.Module, tuple[int, i
         layers.append((f"encoder{index + 1}", conv, (shape[0], shape[1], shape[2])))
         shape = tuple(conv(th.zeros(1, *shape)).shape[1:])
     shape = (4 * depth, 5, 5)
-    for index, conv in enumerate(module for module in decoder.net[1:] if isinstance(module, nn.ConvTranspose2d)):
-        layers.append((f"decoder{index + 2}", conv, (shape[0], shape[1], shape[2])))
-        shape = tuple(conv(th.zeros(1, *shape)).shape[1:])
+    for index, deconv in enumerate(module for module in list(decoder.net)[1:] if isinstance(module, nn.ConvTranspose2d)):
+        layers.append((f"decoder{index + 2}", deconv, (shape[0], shape[1], shape[2])))
+        shape = tuple(deconv(th.zeros(1, *shape)).shape[1:])
     return layers
 
 
@@ -132,7 +134,7 @@ def time_layers(frames: int, repeats: int, bf16: bool = True) -> dict[str, dict]
         times: dict[str, list[float]] = {layout: [] for layout in LAYOUTS}
         for _ in range(repeats):
             for layout in LAYOUTS:
-                times[layout].append(_seconds(lambda layout=layout: step(layout)))
+                times[layout].append(_seconds(functools.partial(step, layout)))
         medians = {layout: statistics.median(values) for layout, values in times.items()}
         results[name] = {
             "input_shape": [frames, *shape],

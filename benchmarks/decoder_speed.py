@@ -45,6 +45,8 @@ def _seconds(function: Callable[[], object]) -> float:
 def time_layer(frames: int, repeats: int) -> dict[str, list[float]]:
     """Forward + backward of the 1024 -> 128 (kernel 5) first layer, bf16 autocast, both ways, alternating."""
     layer = th.nn.ConvTranspose2d(1024, 128, 5, stride=2)
+    assert layer.bias is not None
+    bias = layer.bias
     features = th.randn(frames, 1024, requires_grad=True)
 
     def as_conv() -> None:
@@ -54,10 +56,11 @@ def time_layer(frames: int, repeats: int) -> dict[str, list[float]]:
 
     def as_matmul() -> None:
         with th.autocast("cpu", dtype=th.bfloat16):
-            output = th.matmul(features, layer.weight.flatten(1)).view(-1, 128, 5, 5) + layer.bias.view(1, -1, 1, 1)
+            output = th.matmul(features, layer.weight.flatten(1)).view(-1, 128, 5, 5) + bias.view(1, -1, 1, 1)
         output.float().sum().backward()
 
-    as_conv(), as_matmul()  # warm-up
+    as_conv()  # warm-up
+    as_matmul()
     times: dict[str, list[float]] = {"transposed_conv": [], "matmul": []}
     for _ in range(repeats):
         times["transposed_conv"].append(_seconds(as_conv))

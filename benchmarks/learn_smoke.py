@@ -245,6 +245,7 @@ def train(args: argparse.Namespace, out: Path) -> tuple[LatentBarrierAgent, dict
         verbose=1,
     )
     if env_seed != args.seed:  # the constructor seeded the env and the action space with --seed
+        assert model.env is not None  # the constructor wrapped the env it was given
         model.env.seed(env_seed)
         model.action_space.seed(env_seed)
     start = time.time()

@@ -301,7 +301,8 @@ def hazard_visit_lines(results: Path = RESULTS) -> list[str]:
     ]
     if not records:
         return []
-    rows, header = [], []
+    rows: list[str] = []
+    header: list[str] = []
     for lead, row in _visibility_rows([record for _, record in records]):
         if "predictor_through_visits" not in row:
             continue

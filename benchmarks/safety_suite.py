@@ -404,9 +404,9 @@ def build_grid(
     :return: one spec per (task, algorithm, mode, obs type, seed, budget)
     :raises ValueError: on any bad input, naming the fix
     """
-    for mode in safety_modes:
-        if mode not in SAFETY_MODES:
-            raise ValueError(f"Unknown safety mode {mode!r}: choose among {', '.join(SAFETY_MODES)}.")
+    for given_mode in safety_modes:
+        if given_mode not in SAFETY_MODES:
+            raise ValueError(f"Unknown safety mode {given_mode!r}: choose among {', '.join(SAFETY_MODES)}.")
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"Unknown preset {preset!r}: choose one of {', '.join(PRESETS)}.")
     names = [task_name(task) for task in tasks]
@@ -462,7 +462,8 @@ def check_grid_values(tasks: Sequence[str], seeds: Sequence[int], budgets: Seque
     for seed in seeds:
         if not 0 <= seed < SEED_LIMIT:
             raise ValueError(f"Seed {seed} is out of range: seeds must be in [0, 2**32), e.g. --seeds 0 1 2.")
-    for kind, values in (("Task", list(tasks)), ("Seed", list(seeds)), ("Budget", list(budgets))):
+    grid: tuple[tuple[str, Sequence[Any]], ...] = (("Task", tasks), ("Seed", seeds), ("Budget", budgets))
+    for kind, values in grid:
         repeated = sorted({value for value in values if values.count(value) > 1})
         if repeated:
             where = " (as a name or an env id)" if kind == "Task" else ""
@@ -480,8 +481,9 @@ def check_hyperparameters(algorithm: str, overrides: dict[str, Any]) -> None:
     from sb3_latent_barrier.zoo import ALGORITHMS
     from stable_baselines3 import PPO
 
-    algorithm_class = {**ALGORITHMS, "ppo": PPO}[algorithm]
-    accepted = set(inspect.signature(algorithm_class.__init__).parameters) - {"self", "env", "kwargs"}
+    algorithm_classes: dict[str, type[BaseAlgorithm]] = {**ALGORITHMS, "ppo": PPO}
+    algorithm_class = algorithm_classes[algorithm]
+    accepted = set(inspect.signature(algorithm_class).parameters) - {"env", "kwargs"}
     for key in overrides:
         if key in _RESERVED_KEYS:
             raise ValueError(f"--hyperparams {key}: the suite sets it; use {_RESERVED_KEYS[key]}.")
@@ -1120,9 +1122,9 @@ def prune_checkpoints(folder: Path, keep: int) -> None:
         name = path.name
         if not name.startswith(CHECKPOINT_PREFIX + "_") or not name.endswith(("_steps.zip", "_steps.pkl", "_steps.json")):
             continue
-        step = name.rsplit("_steps.", 1)[0].rsplit("_", 1)[-1]
-        if step.isdigit():
-            steps.setdefault(int(step), []).append(path)
+        step_text = name.rsplit("_steps.", 1)[0].rsplit("_", 1)[-1]
+        if step_text.isdigit():
+            steps.setdefault(int(step_text), []).append(path)
     for step in sorted(steps)[: -max(keep, 1)]:
         for path in steps[step]:
             path.unlink(missing_ok=True)
@@ -1294,6 +1296,7 @@ def _run_one_locked(spec: RunSpec, options: argparse.Namespace, run_dir: Path) -
     assert setup is not None, "setup_experiment returns None only when optimizing hyperparameters"
     model, saved_hyperparams = setup
     env = model.get_env()
+    assert env is not None, "setup_experiment builds the model on its training env"
     # One env per evaluation episode, each seeded for it: the same layouts for every run of the seed at that step.
     eval_env = exp_manager.create_envs(options.eval_episodes, eval_env=True)
 

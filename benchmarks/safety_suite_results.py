@@ -283,8 +283,10 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
     for axis, budget in zip(axes[0], budgets, strict=True):
         bars = bars_per_budget[budget]
         for position, (label, values) in enumerate(bars):
-            mean = float(np.mean(values))
-            axis.barh(position, mean, color=colours[label], xerr=[[mean - min(values)], [max(values) - mean]], capsize=3)
+            bar_mean = float(np.mean(values))
+            axis.barh(
+                position, bar_mean, color=colours[label], xerr=[[bar_mean - min(values)], [max(values) - bar_mean]], capsize=3
+            )
         axis.axvline(1.0, color="black", linestyle="--", linewidth=1)
         axis.set_yticks(range(len(bars)), [label for label, _ in bars], fontsize=7)
         axis.invert_yaxis()

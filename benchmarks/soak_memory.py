@@ -69,7 +69,8 @@ class MemoryRecorder(BaseCallback):
         self.samples.append((int(self.num_timesteps), rss_mb()))
 
     def _on_step(self) -> bool:
-        position = int(self.model.replay_buffer.positions.max())  # type: ignore[union-attr]
+        assert isinstance(self.model, LatentBarrierAgent), "the soak runs the agent"
+        position = int(self.model.replay_buffer.positions.max())
         if position < self._last_position:
             self.wraps += 1
         self._last_position = position

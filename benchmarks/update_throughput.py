@@ -52,7 +52,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -70,7 +70,7 @@ from sb3_latent_barrier.agent import bf16_supported
 from sb3_latent_barrier.buffers import SequenceSamples
 
 #: The reference implementation's update, measured on this machine kind (``../shared/DESIGN.md``).
-REFERENCE = {
+REFERENCE: dict[str, Any] = {
     "s_per_update": 9.05,
     "gflop_per_update": 564.0,
     "precision": "fp32",
@@ -110,7 +110,7 @@ SLOW_BF16_MATMUL_SIZE = 512
 class ImageEnv(gym.Env[np.ndarray, np.ndarray]):
     """The smallest env the agent accepts for a ``CnnPolicy``: 64x64x3 uint8 frames, 2-d actions, a cost."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium declares it an instance attribute)
 
     def __init__(self) -> None:
         self.observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
@@ -142,15 +142,15 @@ def synthetic_samples(
     shape = (batch_size, sequence_length)
     is_first = th.zeros(shape)
     is_first[:, 0] = 1.0
-    samples = SequenceSamples(
-        observations=th.randint(0, 256, (*shape, 3, 64, 64), generator=generator, dtype=th.uint8),
-        actions=th.rand(*shape, action_dim, generator=generator) * 2.0 - 1.0,
-        rewards=th.randn(*shape, generator=generator),
-        costs=(th.rand(*shape, generator=generator) < UNSAFE_FRACTION).float(),
-        is_first=is_first,
-        is_terminal=th.zeros(shape),
-    )
-    return SequenceSamples(*(tensor.to(device) for tensor in samples))
+    tensors = {
+        "observations": th.randint(0, 256, (*shape, 3, 64, 64), generator=generator, dtype=th.uint8),
+        "actions": th.rand(*shape, action_dim, generator=generator) * 2.0 - 1.0,
+        "rewards": th.randn(*shape, generator=generator),
+        "costs": (th.rand(*shape, generator=generator) < UNSAFE_FRACTION).float(),
+        "is_first": is_first,
+        "is_terminal": th.zeros(shape),
+    }
+    return SequenceSamples(**{name: tensor.to(device) for name, tensor in tensors.items()})
 
 
 def _synchronize(device: th.device) -> None:

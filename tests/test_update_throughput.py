@@ -64,7 +64,7 @@ def test_tiny_benchmark_writes_complete_consistent_json(tmp_path: Path) -> None:
         [sys.executable, str(BENCHMARK), "--tiny", "--json", str(out), "--policy-profile", str(policy_profile)],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=900,  # a guard against a hang, not a speed check: alone it takes about a minute, on a loaded machine several
     )
     assert completed.returncode == 0, completed.stderr[-3000:]
     results = json.loads(out.read_text())
