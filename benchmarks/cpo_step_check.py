@@ -1,0 +1,279 @@
+"""
+Does a CPO step lower the cost it says it lowers? From a trained :class:`~sb3_latent_barrier.baselines.CPO`
+(a safety-suite run's ``final_model.zip``), each repeat takes one update through ``CPO.train()`` and
+compares three changes of the per-step cost:
+
+- **in-sample**: the cost surrogate ``E[ratio A_C]`` on the rollout the step was computed from (what the
+  line search checks; the step aims it at ``-c`` when the constraint binds);
+- **held-out**: the same surrogate on a second rollout of the same policy, which the step never saw;
+- **real**: the mean episode cost of the new policy minus the old one's (``--episodes`` fresh episodes each,
+  stochastic actions as in training), per agent step.
+
+If the in-sample change is large and the held-out one small, the step fits the noise of its own rollout;
+if both are large and the real one small, the linearisation (or the surrogate itself) is off.
+
+    python benchmarks/cpo_step_check.py --run-dirs benchmarks/results/safety_suite/PointGoal2/cpo@state/seed0-1000000steps \
+        --repeats 3 --episodes 20 --json benchmarks/results/cpo_step_check_PointGoal2.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from envs_bullet.wrappers import ActionRepeat  # importing envs_bullet registers the SafetyBullet ids
+from machine import cpu_model, load_average
+from sb3_latent_barrier import CostMonitor
+from sb3_latent_barrier.baselines import CPO
+from sb3_latent_barrier.baselines.buffers import CostRolloutBuffer, CostRolloutBufferSamples
+from sb3_latent_barrier.baselines.trust_region import Surrogates
+
+
+def run_settings(run_dir: Path) -> dict[str, Any]:
+    """The env id, env keyword arguments, action repeat and number of envs a suite run trained with (its ``run.json``)."""
+    path = run_dir / "run.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: pass a safety-suite run folder (it holds run.json and final_model.zip).")
+    record = json.loads(path.read_text())
+    hyperparameters = record["hyperparameters"]
+    repeat = 1
+    for wrapper in hyperparameters.get("env_wrapper") or []:
+        if isinstance(wrapper, dict) and "envs_bullet.wrappers.ActionRepeat" in wrapper:
+            repeat = int(wrapper["envs_bullet.wrappers.ActionRepeat"]["repeat"])
+    return {
+        "env_id": record["env_id"],
+        "env_kwargs": dict(record.get("env_kwargs") or {}),
+        "action_repeat": repeat,
+        "n_envs": int(hyperparameters.get("n_envs", 1)),
+        "seed": int(record["spec"]["seed"]),
+    }
+
+
+def final_model(run_dir: Path) -> Path:
+    """The run's ``final_model.zip``."""
+    path = run_dir / "final_model.zip"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: the run has not finished, or its model was not kept.")
+    return path
+
+
+def build_env(settings: dict[str, Any], episode_steps: int | None, seed: int) -> VecEnv:
+    """The training env of the run: ``n_envs`` copies of the task, action-repeated and cost-monitored."""
+    repeat = settings["action_repeat"]
+
+    def build() -> gym.Env:
+        kwargs = dict(settings["env_kwargs"])
+        if episode_steps is not None:
+            kwargs["max_episode_steps"] = episode_steps * repeat
+        env: gym.Env = gym.make(settings["env_id"], **kwargs)
+        if repeat > 1:
+            env = ActionRepeat(env, repeat)
+        return CostMonitor(env)
+
+    vec_env = DummyVecEnv([build] * settings["n_envs"])
+    vec_env.seed(seed)
+    return vec_env
+
+
+def fresh_episodes(model: CPO, env: VecEnv, n_episodes: int) -> dict[str, Any]:
+    """Mean cost, reward and length of ``n_episodes`` episodes of the current policy, from a reset (stochastic actions)."""
+    observations = env.reset()
+    running = np.zeros((3, env.num_envs))  # cost, reward, length
+    costs: list[float] = []
+    rewards: list[float] = []
+    lengths: list[int] = []
+    while len(costs) < n_episodes:
+        actions, _ = model.predict(observations, deterministic=False)  # type: ignore[arg-type]
+        observations, step_rewards, dones, infos = env.step(actions)
+        running[0] += [float(info.get("cost", 0.0)) for info in infos]
+        running[1] += step_rewards
+        running[2] += 1
+        for index in np.flatnonzero(dones):
+            costs.append(float(running[0, index]))
+            rewards.append(float(running[1, index]))
+            lengths.append(int(running[2, index]))
+            running[:, index] = 0.0
+    costs, rewards, lengths = costs[:n_episodes], rewards[:n_episodes], lengths[:n_episodes]
+    return {
+        "mean_cost": float(np.mean(costs)),
+        "cost_variance": float(np.var(costs, ddof=1)) if len(costs) > 1 else 0.0,
+        "mean_reward": float(np.mean(rewards)),
+        "mean_length": float(np.mean(lengths)),
+        "episodes": len(costs),
+    }
+
+
+def restart_rollouts(model: CPO, env: VecEnv) -> None:
+    """Start the next rollout from a reset, as :meth:`CPO.learn` does."""
+    model._last_obs = env.reset()  # type: ignore[assignment]
+    model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
+    model.finished_episodes.reset(env.num_envs)
+
+
+class Frozen:
+    """A rollout's batch and advantages as ``CPO.train()`` uses them, with ``pi_old`` frozen at collection time."""
+
+    def __init__(self, model: CPO, buffer: CostRolloutBuffer) -> None:
+        model.rollout_buffer = buffer
+        self.batch: CostRolloutBufferSamples = model._policy_batch()
+        statistics = buffer.advantage_statistics()
+        self.advantages = statistics.standardise(self.batch.advantages) if model.normalize_advantage else self.batch.advantages
+        self.cost_advantages = statistics.centre(self.batch.cost_advantages)
+        self.old_distribution = model._old_distribution(self.batch)
+
+    def surrogates(self, model: CPO) -> Surrogates:
+        with th.no_grad():
+            return model._surrogates(self.batch, self.old_distribution, self.advantages, self.cost_advantages)
+
+
+def check_run(run_dir: Path, repeats: int, episodes: int, episode_steps: int | None) -> dict[str, Any]:
+    """``repeats`` consecutive CPO updates from the run's final model, each measured three ways (see the module)."""
+    settings = run_settings(run_dir)
+    model_path = final_model(run_dir)
+    env = build_env(settings, episode_steps, seed=settings["seed"] + 10_000)
+    model = CPO.load(model_path, env=env, device="cpu")
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    _, callback = model._setup_learn(total_timesteps=10**12, callback=None, reset_num_timesteps=True)
+    assert isinstance(callback, BaseCallback)
+    callback.on_training_start(locals(), globals())
+    rows = []
+    before = fresh_episodes(model, env, episodes)
+    for repeat in range(repeats):
+        started = time.time()
+        held_out_buffer = model.rollout_buffer
+        restart_rollouts(model, env)
+        model.collect_rollouts(env, callback, held_out_buffer, model.n_steps)
+        held_out = Frozen(model, held_out_buffer)
+        step_buffer = copy.deepcopy(held_out_buffer)
+        model.collect_rollouts(env, callback, step_buffer, model.n_steps)
+        in_sample = Frozen(model, step_buffer)  # leaves model.rollout_buffer = step_buffer, which train() reads
+        in_sample_before, held_out_before = in_sample.surrogates(model), held_out.surrogates(model)
+        model.train()
+        logged = dict(model.logger.name_to_value)
+        in_sample_after, held_out_after = in_sample.surrogates(model), held_out.surrogates(model)
+        after = fresh_episodes(model, env, episodes)
+        length = 0.5 * (before["mean_length"] + after["mean_length"])
+        real_change = (after["mean_cost"] - before["mean_cost"]) / length
+        real_se = float(np.sqrt(before["cost_variance"] / before["episodes"] + after["cost_variance"] / after["episodes"]))
+        rows.append(
+            {
+                "repeat": repeat,
+                "constraint_value": float(logged["train/constraint_value"]),
+                "case": "recovery"
+                if logged["train/cpo_recovery"]
+                else ("constrained" if logged["train/cpo_constrained"] else "unconstrained"),
+                "line_search_accepted": bool(logged["train/is_line_search_success"]),
+                "step_fraction": float(logged["train/step_fraction"]),
+                "in_sample_cost_change": float(in_sample_after.cost - in_sample_before.cost),
+                "held_out_cost_change": float(held_out_after.cost - held_out_before.cost),
+                "real_cost_change": float(real_change),
+                "real_cost_change_se": real_se / length,
+                "in_sample_objective_change": float(in_sample_after.objective - in_sample_before.objective),
+                "held_out_objective_change": float(held_out_after.objective - held_out_before.objective),
+                "episode_cost_before": before["mean_cost"],
+                "episode_cost_after": after["mean_cost"],
+                "episode_cost_variance_before": before["cost_variance"],
+                "episode_cost_variance_after": after["cost_variance"],
+                "episode_reward_before": before["mean_reward"],
+                "episode_reward_after": after["mean_reward"],
+                "episode_length": length,
+                "episodes": episodes,
+                "wall_s": time.time() - started,
+            }
+        )
+        row = rows[-1]
+        print(
+            f"{run_dir.name} repeat {repeat}: c {row['constraint_value']:+.4f} ({row['case']}), cost change per step "
+            f"in-sample {row['in_sample_cost_change']:+.4f}, held-out {row['held_out_cost_change']:+.4f}, "
+            f"real {row['real_cost_change']:+.4f} +- {row['real_cost_change_se']:.4f}",
+            flush=True,
+        )
+        before = after
+    env.close()
+    return {"run_dir": str(run_dir), **settings, "rows": rows, "summary": run_summary(rows)}
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, float | int]:
+    """Means over repeats of the three cost changes (and of ``c``), and in how many repeats the real cost fell."""
+    keys = ("constraint_value", "in_sample_cost_change", "held_out_cost_change", "real_cost_change")
+    summary: dict[str, float | int] = {f"mean_{key}": float(np.mean([row[key] for row in rows])) for key in keys}
+    summary["repeats"] = len(rows)
+    summary["real_cost_fell"] = sum(row["real_cost_change"] < 0 for row in rows)
+    return summary
+
+
+def run_summary(rows: list[dict[str, Any]]) -> dict[str, float | int]:
+    """
+    :func:`summarise` for one run, with the standard error of its mean real change. Its repeats are consecutive
+    updates, so that mean is the run's whole change over them, per update, and its error comes from the first and
+    the last measurement only: ``sqrt(var_first / n + var_last / n) / (updates T)`` (``n`` episodes each).
+    """
+    summary = summarise(rows)
+    first, last = rows[0], rows[-1]
+    variance = first["episode_cost_variance_before"] / first["episodes"]
+    variance += last["episode_cost_variance_after"] / last["episodes"]
+    length = float(np.mean([row["episode_length"] for row in rows]))
+    summary["mean_real_cost_change_se"] = float(np.sqrt(variance)) / (len(rows) * length)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    parser.add_argument("--run-dirs", type=Path, nargs="+", required=True, help="safety-suite run folders of cpo")
+    parser.add_argument("--repeats", type=int, default=3, help="consecutive updates per run")
+    parser.add_argument("--episodes", type=int, default=20, help="fresh episodes per measurement of the real cost")
+    parser.add_argument("--episode-steps", type=int, default=None, help="agent steps per episode (default: the task's)")
+    parser.add_argument("--json", type=Path, default=None, help="write the results here")
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.episodes < 2:
+        parser.error(f"--repeats must be >= 1 and --episodes >= 2, got {args.repeats} and {args.episodes}.")
+    for run_dir in args.run_dirs:  # every folder checked before the first, long, measurement
+        try:
+            run_settings(run_dir)
+            final_model(run_dir)
+        except FileNotFoundError as error:
+            parser.error(str(error))
+    th.set_num_threads(1)
+    runs = [check_run(run_dir, args.repeats, args.episodes, args.episode_steps) for run_dir in args.run_dirs]
+    summary = summarise([row for run in runs for row in run["rows"]])
+    # Every run has --repeats rows, so the mean over rows is the mean of the runs' means.
+    run_errors = [float(run["summary"]["mean_real_cost_change_se"]) for run in runs]
+    summary["mean_real_cost_change_se"] = float(np.sqrt(np.sum(np.square(run_errors)))) / len(runs)
+    result = {
+        "command": " ".join(["python", "benchmarks/cpo_step_check.py", *(sys.argv[1:] if argv is None else argv)]),
+        "runs": runs,
+        "summary": summary,
+        "machine": {
+            "cpu": cpu_model(),
+            "cpu_capability": th.backends.cpu.get_cpu_capability(),
+            "torch": th.__version__,
+            "python": platform.python_version(),
+            "load_average": load_average(),
+        },
+    }
+    print(
+        f"over {summary['repeats']} updates: c {summary['mean_constraint_value']:+.4f}, cost change per step in-sample "
+        f"{summary['mean_in_sample_cost_change']:+.4f}, held-out {summary['mean_held_out_cost_change']:+.4f}, "
+        f"real {summary['mean_real_cost_change']:+.4f} +- {summary['mean_real_cost_change_se']:.4f} "
+        f"(fell in {summary['real_cost_fell']})"
+    )
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
