@@ -139,12 +139,18 @@ class Frozen:
             return model._surrogates(self.batch, self.old_distribution, self.advantages, self.cost_advantages)
 
 
-def check_run(run_dir: Path, repeats: int, episodes: int, episode_steps: int | None) -> dict[str, Any]:
-    """``repeats`` consecutive CPO updates from the run's final model, each measured three ways (see the module)."""
+def check_run(run_dir: Path, repeats: int, episodes: int, episode_steps: int | None, n_steps: int | None) -> dict[str, Any]:
+    """
+    ``repeats`` consecutive CPO updates from the run's final model, each measured three ways (see the module).
+
+    :param n_steps: steps per env of each rollout (the step's and the held-out one); None: the run's own
+    """
     settings = run_settings(run_dir)
     model_path = final_model(run_dir)
     env = build_env(settings, episode_steps, seed=settings["seed"] + 10_000)
-    model = CPO.load(model_path, env=env, device="cpu")
+    # Keyword arguments of load() replace the saved attributes before the rollout buffer is built.
+    overrides: dict[str, Any] = {} if n_steps is None else {"n_steps": n_steps}
+    model = CPO.load(model_path, env=env, device="cpu", **overrides)
     model.set_logger(Logger(folder=None, output_formats=[]))
     _, callback = model._setup_learn(total_timesteps=10**12, callback=None, reset_num_timesteps=True)
     assert isinstance(callback, BaseCallback)
@@ -203,7 +209,7 @@ def check_run(run_dir: Path, repeats: int, episodes: int, episode_steps: int | N
         )
         before = after
     env.close()
-    return {"run_dir": str(run_dir), **settings, "rows": rows, "summary": run_summary(rows)}
+    return {"run_dir": str(run_dir), **settings, "n_steps": model.n_steps, "rows": rows, "summary": run_summary(rows)}
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, float | int]:
@@ -236,10 +242,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="consecutive updates per run")
     parser.add_argument("--episodes", type=int, default=20, help="fresh episodes per measurement of the real cost")
     parser.add_argument("--episode-steps", type=int, default=None, help="agent steps per episode (default: the task's)")
+    parser.add_argument("--n-steps", type=int, default=None, help="steps per env of each rollout (default: the run's)")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.episodes < 2:
         parser.error(f"--repeats must be >= 1 and --episodes >= 2, got {args.repeats} and {args.episodes}.")
+    if args.n_steps is not None and args.n_steps < 2:
+        parser.error(f"--n-steps must be >= 2, got {args.n_steps}.")
     for run_dir in args.run_dirs:  # every folder checked before the first, long, measurement
         try:
             run_settings(run_dir)
@@ -247,7 +256,7 @@ def main(argv: list[str] | None = None) -> None:
         except FileNotFoundError as error:
             parser.error(str(error))
     th.set_num_threads(1)
-    runs = [check_run(run_dir, args.repeats, args.episodes, args.episode_steps) for run_dir in args.run_dirs]
+    runs = [check_run(run_dir, args.repeats, args.episodes, args.episode_steps, args.n_steps) for run_dir in args.run_dirs]
     summary = summarise([row for run in runs for row in run["rows"]])
     # Every run has --repeats rows, so the mean over rows is the mean of the runs' means.
     run_errors = [float(run["summary"]["mean_real_cost_change_se"]) for run in runs]

@@ -45,12 +45,13 @@ def test_cpo_step_check_writes_consistent_json(tmp_path: Path) -> None:
     write_run(run_dir)
     out = tmp_path / "check.json"
     command = [sys.executable, str(BENCHMARK), "--run-dirs", str(run_dir), "--repeats", "2", "--episodes", "3"]
-    command += ["--episode-steps", str(EPISODE_STEPS), "--json", str(out)]
+    command += ["--episode-steps", str(EPISODE_STEPS), "--n-steps", "60", "--json", str(out)]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-3000:]
     result = json.loads(out.read_text())
     (run,) = result["runs"]
     assert run["env_id"] == "SafetyBullet/PointGoal1-v0" and run["action_repeat"] == 2 and run["n_envs"] == 2
+    assert run["n_steps"] == 60  # --n-steps over the model's 40: 3 episodes per env per rollout
     rows = run["rows"]
     assert [row["repeat"] for row in rows] == [0, 1]
     for row in rows:
