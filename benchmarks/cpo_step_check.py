@@ -36,6 +36,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from envs_bullet.wrappers import ActionRepeat  # importing envs_bullet registers the SafetyBullet ids
 from machine import cpu_model, load_average
+from safety_suite import action_repeat
 from sb3_latent_barrier import CostMonitor
 from sb3_latent_barrier.baselines import CPO
 from sb3_latent_barrier.baselines.buffers import CostRolloutBuffer, CostRolloutBufferSamples
@@ -49,14 +50,10 @@ def run_settings(run_dir: Path) -> dict[str, Any]:
         raise FileNotFoundError(f"{path} not found: pass a safety-suite run folder (it holds run.json and final_model.zip).")
     record = json.loads(path.read_text())
     hyperparameters = record["hyperparameters"]
-    repeat = 1
-    for wrapper in hyperparameters.get("env_wrapper") or []:
-        if isinstance(wrapper, dict) and "envs_bullet.wrappers.ActionRepeat" in wrapper:
-            repeat = int(wrapper["envs_bullet.wrappers.ActionRepeat"]["repeat"])
     return {
         "env_id": record["env_id"],
         "env_kwargs": dict(record.get("env_kwargs") or {}),
-        "action_repeat": repeat,
+        "action_repeat": action_repeat(hyperparameters),
         "n_envs": int(hyperparameters.get("n_envs", 1)),
         "seed": int(record["spec"]["seed"]),
     }
@@ -91,22 +88,15 @@ def build_env(settings: dict[str, Any], episode_steps: int | None, seed: int) ->
 def fresh_episodes(model: CPO, env: VecEnv, n_episodes: int) -> dict[str, Any]:
     """Mean cost, reward and length of ``n_episodes`` episodes of the current policy, from a reset (stochastic actions)."""
     observations = env.reset()
-    running = np.zeros((3, env.num_envs))  # cost, reward, length
-    costs: list[float] = []
-    rewards: list[float] = []
-    lengths: list[int] = []
-    while len(costs) < n_episodes:
+    episodes: list[dict[str, float]] = []  # the CostMonitor's info["episode"]: "r", "c", "l" (agent steps)
+    while len(episodes) < n_episodes:
         actions, _ = model.predict(observations, deterministic=False)  # type: ignore[arg-type]
-        observations, step_rewards, dones, infos = env.step(actions)
-        running[0] += [float(info.get("cost", 0.0)) for info in infos]
-        running[1] += step_rewards
-        running[2] += 1
-        for index in np.flatnonzero(dones):
-            costs.append(float(running[0, index]))
-            rewards.append(float(running[1, index]))
-            lengths.append(int(running[2, index]))
-            running[:, index] = 0.0
-    costs, rewards, lengths = costs[:n_episodes], rewards[:n_episodes], lengths[:n_episodes]
+        observations, _, _, infos = env.step(actions)
+        episodes += [info["episode"] for info in infos if "episode" in info]
+    episodes = episodes[:n_episodes]
+    costs = [float(episode["c"]) for episode in episodes]
+    rewards = [float(episode["r"]) for episode in episodes]
+    lengths = [int(episode["l"]) for episode in episodes]
     return {
         "mean_cost": float(np.mean(costs)),
         "cost_variance": float(np.var(costs, ddof=1)) if len(costs) > 1 else 0.0,
