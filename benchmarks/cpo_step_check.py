@@ -39,8 +39,8 @@ from machine import cpu_model, load_average
 from safety_suite import action_repeat
 from sb3_latent_barrier import CostMonitor
 from sb3_latent_barrier.baselines import CPO
-from sb3_latent_barrier.baselines.buffers import CostRolloutBuffer, CostRolloutBufferSamples
-from sb3_latent_barrier.baselines.trust_region import Surrogates
+from sb3_latent_barrier.baselines.buffers import CostRolloutBuffer
+from sb3_latent_barrier.baselines.trust_region import FrozenRollout, Surrogates
 
 
 def run_settings(run_dir: Path) -> dict[str, Any]:
@@ -113,20 +113,16 @@ def restart_rollouts(model: CPO, env: VecEnv) -> None:
     model.finished_episodes.reset(env.num_envs)
 
 
-class Frozen:
+def freeze(model: CPO, buffer: CostRolloutBuffer) -> FrozenRollout:
     """A rollout's batch and advantages as ``CPO.train()`` uses them, with ``pi_old`` frozen at collection time."""
+    model.rollout_buffer = buffer
+    return model._freeze_rollout()
 
-    def __init__(self, model: CPO, buffer: CostRolloutBuffer) -> None:
-        model.rollout_buffer = buffer
-        self.batch: CostRolloutBufferSamples = model._policy_batch()
-        statistics = buffer.advantage_statistics()
-        self.advantages = statistics.standardise(self.batch.advantages) if model.normalize_advantage else self.batch.advantages
-        self.cost_advantages = statistics.centre(self.batch.cost_advantages)
-        self.old_distribution = model._old_distribution(self.batch)
 
-    def surrogates(self, model: CPO) -> Surrogates:
-        with th.no_grad():
-            return model._surrogates(self.batch, self.old_distribution, self.advantages, self.cost_advantages)
+def surrogates(model: CPO, rollout: FrozenRollout) -> Surrogates:
+    """The surrogates of the model's current policy on a frozen rollout."""
+    with th.no_grad():
+        return model._surrogates(rollout)
 
 
 def check_run(run_dir: Path, repeats: int, episodes: int, episode_steps: int | None, n_steps: int | None) -> dict[str, Any]:
@@ -152,14 +148,14 @@ def check_run(run_dir: Path, repeats: int, episodes: int, episode_steps: int | N
         held_out_buffer = model.rollout_buffer
         restart_rollouts(model, env)
         model.collect_rollouts(env, callback, held_out_buffer, model.n_steps)
-        held_out = Frozen(model, held_out_buffer)
+        held_out = freeze(model, held_out_buffer)
         step_buffer = copy.deepcopy(held_out_buffer)
         model.collect_rollouts(env, callback, step_buffer, model.n_steps)
-        in_sample = Frozen(model, step_buffer)  # leaves model.rollout_buffer = step_buffer, which train() reads
-        in_sample_before, held_out_before = in_sample.surrogates(model), held_out.surrogates(model)
+        in_sample = freeze(model, step_buffer)  # leaves model.rollout_buffer = step_buffer, which train() reads
+        in_sample_before, held_out_before = surrogates(model, in_sample), surrogates(model, held_out)
         model.train()
         logged = dict(model.logger.name_to_value)
-        in_sample_after, held_out_after = in_sample.surrogates(model), held_out.surrogates(model)
+        in_sample_after, held_out_after = surrogates(model, in_sample), surrogates(model, held_out)
         after = fresh_episodes(model, env, episodes)
         length = 0.5 * (before["mean_length"] + after["mean_length"])
         real_change = (after["mean_cost"] - before["mean_cost"]) / length

@@ -268,14 +268,10 @@ class CPO(CostTrustRegionAlgorithm):
         """One CPO update: solve the linearised problem, line-search the step, regress the critics."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        statistics = self.rollout_buffer.advantage_statistics()
-        batch = self._policy_batch()
-        advantages = statistics.standardise(batch.advantages) if self.normalize_advantage else batch.advantages
-        cost_advantages = statistics.centre(batch.cost_advantages)
-        old_distribution = self._old_distribution(batch)
+        rollout = self._freeze_rollout()
 
         def evaluate() -> Surrogates:
-            return self._surrogates(batch, old_distribution, advantages, cost_advantages)
+            return self._surrogates(rollout)
 
         before = evaluate()
         parameters, kl_gradient = self._kl_gradient(before.kl)

@@ -19,7 +19,6 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
-from sb3_latent_barrier.baselines.lagrange import penalised_advantage
 from sb3_latent_barrier.baselines.policies import CnnPolicy, CostActorCriticPolicy, MlpPolicy, MultiInputPolicy
 from sb3_latent_barrier.baselines.trust_region import CostTrustRegionAlgorithm, Surrogates
 
@@ -154,16 +153,10 @@ class TRPOLagrangian(CostTrustRegionAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         multiplier = self._update_lagrange_multiplier()
-        statistics = self.rollout_buffer.advantage_statistics()
-        batch = self._policy_batch()
-        advantages = penalised_advantage(
-            batch.advantages, batch.cost_advantages, multiplier, statistics, normalize=self.normalize_advantage
-        )
-        cost_advantages = statistics.centre(batch.cost_advantages)
-        old_distribution = self._old_distribution(batch)
+        rollout = self._freeze_rollout(cost_penalty=multiplier)
 
         def evaluate() -> Surrogates:
-            return self._surrogates(batch, old_distribution, advantages, cost_advantages)
+            return self._surrogates(rollout)
 
         before = evaluate()
         parameters, kl_gradient = self._kl_gradient(before.kl)

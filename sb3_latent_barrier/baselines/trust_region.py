@@ -26,6 +26,7 @@ from torch import nn
 
 from sb3_latent_barrier.baselines.buffers import CostRolloutBufferSamples, subsample
 from sb3_latent_barrier.baselines.common import CostOnPolicyAlgorithm
+from sb3_latent_barrier.baselines.lagrange import penalised_advantage
 
 
 class Surrogates(NamedTuple):
@@ -40,6 +41,22 @@ class Surrogates(NamedTuple):
     objective: th.Tensor
     cost: th.Tensor
     kl: th.Tensor
+
+
+class FrozenRollout(NamedTuple):
+    """
+    The rollout one trust-region update is computed from, prepared once before the step.
+
+    :param batch: the rollout in one batch (sub-sampled by ``sub_sampling_factor``)
+    :param advantages: ``(B,)`` reward advantages as the objective uses them
+    :param cost_advantages: ``(B,)`` cost advantages, centred over the rollout
+    :param old_distribution: ``pi_old``, the policy's distribution on the batch before the step
+    """
+
+    batch: CostRolloutBufferSamples
+    advantages: th.Tensor
+    cost_advantages: th.Tensor
+    old_distribution: Distribution
 
 
 class LineSearchResult(NamedTuple):
@@ -68,27 +85,39 @@ class CostTrustRegionAlgorithm(CostOnPolicyAlgorithm, TRPO):
             # get_distribution returns the policy's one distribution object, refilled at every call: copy it.
             return copy.copy(self.policy.get_distribution(batch.observations))
 
-    def _surrogates(
-        self,
-        batch: CostRolloutBufferSamples,
-        old_distribution: Distribution,
-        advantages: th.Tensor,
-        cost_advantages: th.Tensor,
-    ) -> Surrogates:
+    def _freeze_rollout(self, cost_penalty: float = 0.0) -> FrozenRollout:
         """
-        :param batch: the rollout
-        :param old_distribution: ``pi_old`` from :meth:`_old_distribution`
-        :param advantages: ``(B,)`` reward advantages as the objective uses them
-        :param cost_advantages: ``(B,)`` cost advantages as the constraint uses them
+        The rollout buffer's contents as the step uses them. The reward advantages are the Lagrangian advantage
+        ``(A_R - lambda A_C) / (1 + lambda)`` with ``lambda = cost_penalty``, so 0 gives ``A_R`` itself; with
+        ``normalize_advantage``, ``A_R`` is standardised and ``A_C`` centred over the whole rollout first.
+        The cost advantages are always centred and never scaled, to keep the units of the constraint.
+
+        :param cost_penalty: ``lambda`` (``TRPOLagrangian``'s multiplier; 0 for ``CPO``)
+        """
+        statistics = self.rollout_buffer.advantage_statistics()
+        batch = self._policy_batch()
+        return FrozenRollout(
+            batch=batch,
+            advantages=penalised_advantage(
+                batch.advantages, batch.cost_advantages, cost_penalty, statistics, normalize=self.normalize_advantage
+            ),
+            cost_advantages=statistics.centre(batch.cost_advantages),
+            old_distribution=self._old_distribution(batch),
+        )
+
+    def _surrogates(self, rollout: FrozenRollout) -> Surrogates:
+        """
+        :param rollout: from :meth:`_freeze_rollout`
         :return: the surrogates at the current parameters
         """
+        batch = rollout.batch
         distribution = self.policy.get_distribution(batch.observations)
         log_prob = distribution.log_prob(self._actions_for_distribution(batch.actions))
         ratio = th.exp(log_prob - batch.old_log_prob)
         return Surrogates(
-            objective=(advantages * ratio).mean(),
-            cost=(cost_advantages * ratio).mean(),
-            kl=kl_divergence(distribution, old_distribution).mean(),
+            objective=(rollout.advantages * ratio).mean(),
+            cost=(rollout.cost_advantages * ratio).mean(),
+            kl=kl_divergence(distribution, rollout.old_distribution).mean(),
         )
 
     def _kl_gradient(self, kl: th.Tensor) -> tuple[list[nn.Parameter], th.Tensor]:
@@ -203,4 +232,4 @@ class CostTrustRegionAlgorithm(CostOnPolicyAlgorithm, TRPO):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
 
-__all__ = ["CostTrustRegionAlgorithm", "LineSearchResult", "Surrogates"]
+__all__ = ["CostTrustRegionAlgorithm", "FrozenRollout", "LineSearchResult", "Surrogates"]
