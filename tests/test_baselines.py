@@ -441,6 +441,30 @@ def test_cpo_constraint_value_from_episode_costs() -> None:
     assert model.constraint_value() == pytest.approx((summary.mean_cost - 2.0) / 20.0)
 
 
+@pytest.mark.parametrize("algorithm", [TRPOLagrangian, CPO])
+@pytest.mark.parametrize("normalize", [True, False])
+def test_frozen_rollout_advantages(algorithm: type, normalize: bool) -> None:
+    model = make_model(algorithm, normalize_advantage=normalize)
+    model.learn(N_STEPS)  # leaves the last rollout in the buffer
+    statistics = model.rollout_buffer.advantage_statistics()
+    plain, penalised = model._freeze_rollout(), model._freeze_rollout(cost_penalty=0.5)  # each its own shuffle
+    for rollout, multiplier in ((plain, 0.0), (penalised, 0.5)):
+        batch = rollout.batch
+        reward = statistics.standardise(batch.advantages) if normalize else batch.advantages
+        cost = statistics.centre(batch.cost_advantages)
+        # The cost advantage is centred whatever normalize says; with multiplier 0 (CPO) the reward advantage is itself.
+        assert th.equal(rollout.cost_advantages, cost)
+        expected = (reward - multiplier * (cost if normalize else batch.cost_advantages)) / (1.0 + multiplier)
+        assert th.equal(rollout.advantages, reward) if multiplier == 0.0 else th.allclose(rollout.advantages, expected)
+    # pi_old is frozen: a later change of the policy leaves it, and the surrogates' ratio moves off 1.
+    before = plain.old_distribution.distribution.mean.clone()
+    with th.no_grad():
+        for parameter in model.policy.action_net.parameters():
+            parameter.add_(0.1)
+    assert th.equal(plain.old_distribution.distribution.mean, before)
+    assert float(model._surrogates(plain).kl) > 0.0
+
+
 def test_discrete_actions() -> None:
     env = HazardLineEnv(discrete=True)
     model = PPOLagrangian("MlpPolicy", env, seed=0, policy_kwargs=TINY_NET, cost_limit=0.0, **TINY[PPOLagrangian])
