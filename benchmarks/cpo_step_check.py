@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -35,8 +34,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from envs_bullet.wrappers import ActionRepeat  # importing envs_bullet registers the SafetyBullet ids
-from machine import cpu_model, load_average
-from safety_suite import action_repeat
+from safety_suite import action_repeat, machine_record
 from sb3_latent_barrier import CostMonitor
 from sb3_latent_barrier.baselines import CPO
 from sb3_latent_barrier.baselines.buffers import CostRolloutBuffer
@@ -251,13 +249,7 @@ def main(argv: list[str] | None = None) -> None:
         "command": " ".join(["python", "benchmarks/cpo_step_check.py", *(sys.argv[1:] if argv is None else argv)]),
         "runs": runs,
         "summary": summary,
-        "machine": {
-            "cpu": cpu_model(),
-            "cpu_capability": th.backends.cpu.get_cpu_capability(),
-            "torch": th.__version__,
-            "python": platform.python_version(),
-            "load_average": load_average(),
-        },
+        "machine": machine_record("cpu", "fp32"),  # CPO.load(device="cpu"); the baselines' updates are always fp32
     }
     print(
         f"over {summary['repeats']} updates: c {summary['mean_constraint_value']:+.4f}, cost change per step in-sample "
