@@ -16,7 +16,7 @@ pixel-task-defaults: &defaults
         repeat: 2                       # paper / LAMBDA / Safe-SLAC: action repeat 2 (costs summed)
   n_envs: 4
   n_steps: 1250                         # 5000 agent steps = 10 episodes of 500 per update (Safety Gym takes 30
-                                        #   episodes, which would leave 33 updates in a 1M budget)
+                                        #   episodes, 15,000 agent steps here, which would leave 67 updates in a 1M budget)
   batch_size: 500                       # critic minibatches: 10 per epoch
   n_critic_updates: 8                   # 8 epochs x 10 minibatches = Safety Gym's 80 critic steps (vf_iters 80)
   learning_rate: !!float 1e-3           # Safety Gym: vf_lr 1e-3

@@ -17,7 +17,7 @@ pixel-task-defaults: &defaults
         repeat: 2                       # paper / LAMBDA / Safe-SLAC: action repeat 2 (costs summed)
   n_envs: 4
   n_steps: 1250                         # 5000 agent steps = 10 episodes of 500 per update (Safety Gym takes 30
-                                        #   episodes, which would leave 33 updates in a 1M budget)
+                                        #   episodes, 15,000 agent steps here, which would leave 67 updates in a 1M budget)
   batch_size: 250
   n_epochs: 10                          # SB3 PPO default
   learning_rate: !!float 3e-4           # Safety Gym: pi_lr 3e-4
