@@ -37,7 +37,7 @@ from imagined_labels import DEFAULT_ENV_ID, model_diagnostic_parser, named_model
 from learn_smoke import make_env
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.utils import set_random_seed
-from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
+from stable_baselines3.common.vec_env import VecEnv
 from suite_runs import build_env, final_model, is_run_folder, load_model, run_settings
 
 from sb3_latent_barrier import LatentBarrierAgent
@@ -178,7 +178,7 @@ def model_and_env(path: str, env_id: str | None, seed: int) -> tuple[BaseAlgorit
     model = LatentBarrierAgent.load(path, device="cpu")
     set_random_seed(seed)
     env_id = env_id or DEFAULT_ENV_ID
-    return model, VecTransposeImage(make_env(env_id, seed=seed)), env_id
+    return model, make_env(env_id, seed=seed), env_id
 
 
 def score_model(path: str, args: argparse.Namespace) -> dict:
