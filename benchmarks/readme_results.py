@@ -542,7 +542,9 @@ def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = No
 
 #: ``latent_barrier`` hyperparameters its ``none`` mode does not act on: the barrier's and the Lagrangian's (the barrier
 #: still learns there, on detached latents, for diagnostics), so a ``none`` run differing only in these is the ablation.
-NONE_MODE_UNREAD = frozenset({"safety_mode", "safety_threshold", "cost_limit", "lagrangian_learning_rate"})
+NONE_MODE_UNREAD = frozenset(
+    {"safety_mode", "safety_threshold", "cost_limit", "lagrangian_learning_rate", "lagrangian_cost_source"}
+)
 
 
 def _acted_on_by_none(hyperparameters: dict[str, Any]) -> dict[str, Any]:

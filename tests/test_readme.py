@@ -112,7 +112,16 @@ def test_barrier_runs_are_compared_with_the_none_runs_of_their_own_settings():
         latent("none", 0.06, 1.0, "none"),
         latent("none", 0.08, -1.0, "none-hold10", seed_action_hold=10),
         # barrier-only and Lagrangian-only settings do not split the ablation off
-        latent("barrier", 0.02, 0.9, "barrier-beta10", barrier_coefs=[10.0] * 3, safety_threshold=0.1, cost_limit=5.0),
+        latent(
+            "barrier",
+            0.02,
+            0.9,
+            "barrier-beta10",
+            barrier_coefs=[10.0] * 3,
+            safety_threshold=0.1,
+            cost_limit=5.0,
+            lagrangian_cost_source="real",
+        ),
         latent("barrier", 0.03, 0.9, "barrier-beta10-hold10", barrier_coefs=[10.0] * 3, seed_action_hold=10),
         latent("barrier", 0.01, 0.9, "barrier-bs32", batch_size=32),  # no none runs with batch 32
         _run("ppo_lagrangian", None, "pixels", 0.05, 40.0, 0.5),
