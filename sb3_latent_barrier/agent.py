@@ -319,7 +319,10 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         is until a call has steps behind it. On PointGoal1 (``barrier_scale`` ``"cost"``, ``cost_limit`` 10, 3 seeds,
         ``benchmarks/safety_suite.py`` and ``benchmarks/train_log_means.py``) the imagined rate read 0.008-0.021 per
         step from 40k to 54k env steps while the real training cost was 0.046-0.049, under a budget of 0.02: the
-        safety predictor's rate held the multiplier down while the policy paid more than twice the limit
+        safety predictor's rate held the multiplier down while the policy paid more than twice the limit. With
+        ``"real"`` (same config, 2 seeds) the Cost Regret at 100k fell from 0.030 to 0.018, but the final Cost
+        Return was 36.0 and the Reward Return 1.69 (3.51 with ``"imagined"``): after a burst of cost the multiplier
+        falls by at most ``lagrangian_learning_rate`` times the budget per update
     :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
     :param seed_action_hold: agent steps each random action of the seed phase (before ``learning_starts``) is
         held, redrawn at every episode start; 1 draws a new uniform action every step, as SB3 and Dreamer do. A
