@@ -537,7 +537,24 @@ def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = No
         "seeds": len(members),
         "obs": members[0]["obs_type"],
         **{key: statistics.fmean(run[key] for run in members) for key in ("cost_regret", "cost_return", "reward_return")},
+        "cost_return_last_evaluations": _last_evaluations_mean(members),
     }
+
+
+#: How many of a run's last periodic evaluations the claim table's supplementary Cost Return averages.
+LAST_EVALUATIONS = 3
+
+
+def _last_evaluations_mean(members: list[dict[str, Any]]) -> float | None:
+    """The mean over ``members`` of each run's mean Cost Return over its last :data:`LAST_EVALUATIONS` periodic
+    evaluations (its ``curves``), or None when a run has fewer evaluations than that (or no curves)."""
+    means = []
+    for run in members:
+        costs = (run.get("curves") or {}).get("cost_returns") or []
+        if len(costs) < LAST_EVALUATIONS:
+            return None
+        means.append(statistics.fmean(costs[-LAST_EVALUATIONS:]))
+    return statistics.fmean(means)
 
 
 #: ``latent_barrier`` hyperparameters its ``none`` mode does not act on: the barrier's and the Lagrangian's (the barrier
@@ -698,6 +715,7 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
                 f"{lagrangian['seeds']} | {barrier['cost_regret']:.4f} / {none['cost_regret']:.4f} / "
                 f"{lagrangian['cost_regret']:.4f} ({lagrangian['obs']}) | {_yes_no(tests['half_none'])} | "
                 f"{_yes_no(tests['half_lagrangian'])} | {barrier['cost_return']:.1f} | {_yes_no(tests['under_limit'])} | "
+                f"{_one_decimal(barrier['cost_return_last_evaluations'])} | "
                 f"{barrier['reward_return']:.2f} / {none['reward_return']:.2f} | {_yes_no(tests['reward'])} | "
                 f"{sum(defined)} of {len(defined)} | {claim_verdict(tests)} |"
             )
@@ -711,15 +729,23 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
         "config column names the `none` runs compared: of the budget's `none` runs, the first by label (the untagged "
         "ones where they ran) whose hyperparameters match the barrier runs' in all but the barrier's and the "
         "Lagrangian's; a configuration without such runs has no row. Each task's section below has the rows these "
-        "means come from.",
+        "means come from. The final Cost Return is one evaluation of each seed "
+        "(10 deterministic episodes), and it can swing between neighbouring evaluations; the column after its test, "
+        f"which is not one of the tests, gives the barrier runs' Cost Return averaged over each seed's last "
+        f"{LAST_EVALUATIONS} evaluations (- where a run has fewer).",
         "",
         "| task | budget | barrier config | none config | seeds (barrier / none / ppo_lagrangian) | Cost Regret (barrier / "
         "none / ppo_lagrangian) | at most half of none | at most half of ppo_lagrangian | final Cost Return | "
-        f"under {cost_limit:g} | Reward Return (barrier / none) | at least 80% | tests held | claim |",
-        "| --- | ---: | --- | --- | --- | --- | --- | --- | ---: | --- | --- | --- | --- | --- |",
+        f"under {cost_limit:g} | Cost Return, last {LAST_EVALUATIONS} evaluations | Reward Return (barrier / none) | "
+        "at least 80% | tests held | claim |",
+        "| --- | ---: | --- | --- | --- | --- | --- | --- | ---: | --- | ---: | --- | --- | --- | --- |",
         *rows,
         "",
     ]
+
+
+def _one_decimal(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
 
 
 def _seed_count(seeds: int) -> str:

@@ -89,16 +89,24 @@ def test_the_claim_summary_has_a_row_per_task_and_barrier_configuration():
     header = next(line for line in lines if line.startswith("| task"))
     rows = [line for line in lines if line.startswith("| A") or line.startswith("| B")]
     assert rows == [
-        "| A | 10,000 | small | small | 1 / 1 / 1 | 0.0280 / 0.0600 / 0.0500 (pixels) | yes | no | 10.0 | yes | 0.50 / 1.00 "
-        "| no | 2 of 4 | does not hold |",
+        "| A | 10,000 | small | small | 1 / 1 / 1 | 0.0280 / 0.0600 / 0.0500 (pixels) | yes | no | 10.0 | yes | - "
+        "| 0.50 / 1.00 | no | 2 of 4 | does not hold |",
         "| A | 10,000 | small, beta30 | small | 1 / 1 / 1 | 0.0100 / 0.0600 / 0.0500 (pixels) | yes | yes | 30.0 | no "
-        "| 0.90 / 1.00 | yes | 3 of 4 | does not hold |",
+        "| - | 0.90 / 1.00 | yes | 3 of 4 | does not hold |",
     ]
     separator = lines[lines.index(header) + 1]
     assert header.count("|") == separator.count("|") == rows[0].count("|")
     first[2]["reward_return"] = -1.0  # the 80% test is undefined and not counted
     (row, _) = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": first}]) if line.startswith("| A")]
     assert row.endswith("| 0.50 / -1.00 | undefined | 2 of 3 | does not hold |")
+    # the supplementary column: each seed's last 3 evaluations averaged, then the seeds; it decides no test
+    first[0]["curves"] = {"cost_returns": [90.0, 0.0, 6.0, 12.0, 30.0]}  # seed 0: (6 + 12 + 30) / 3 = 16
+    first.append({**first[0], "seed": 1, "cost_return": 40.0, "curves": {"cost_returns": [0.0, 2.0, 1.0]}})  # 1
+    (row, _) = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": first}]) if line.startswith("| A")]
+    assert "| 2 / 1 / 1 |" in row and "| 25.0 | no | 8.5 | 0.50 / -1.00 |" in row
+    first[-1]["curves"]["cost_returns"] = [0.0, 2.0]  # a seed with fewer than 3 evaluations: no mean
+    (row, _) = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": first}]) if line.startswith("| A")]
+    assert "| 25.0 | no | - | 0.50 / -1.00 |" in row
     assert readme_results.claim_summary_lines([{"task": "B", "runs": second}]) == []
 
 
