@@ -560,7 +560,14 @@ def _last_evaluations_mean(members: list[dict[str, Any]]) -> float | None:
 #: ``latent_barrier`` hyperparameters its ``none`` mode does not act on: the barrier's and the Lagrangian's (the barrier
 #: still learns there, on detached latents, for diagnostics), so a ``none`` run differing only in these is the ablation.
 NONE_MODE_UNREAD = frozenset(
-    {"safety_mode", "safety_threshold", "cost_limit", "lagrangian_learning_rate", "lagrangian_cost_source"}
+    {
+        "safety_mode",
+        "safety_threshold",
+        "cost_limit",
+        "lagrangian_learning_rate",
+        "lagrangian_cost_source",
+        "max_lagrange_multiplier",
+    }
 )
 
 

@@ -82,6 +82,7 @@ NUMBER_RANGES: dict[str, tuple[float, bool, float, bool, str]] = {
     "safety_threshold": (-np.inf, False, np.inf, False, "the safety predictor's cost above which a latent is unsafe"),
     "cost_limit": (0.0, True, np.inf, False, "the per-episode cost limit d"),
     "lagrangian_learning_rate": (0.0, True, np.inf, False, "the Lagrange multiplier's step size"),
+    "max_lagrange_multiplier": (0.0, True, np.inf, False, "the Lagrange multiplier's upper bound, or None"),
     "actor_learning_rate": (0.0, False, np.inf, False, "the actor's learning rate"),
     "critic_learning_rate": (0.0, False, np.inf, False, "the critic's learning rate"),
     "entropy_coef": (0.0, True, np.inf, False, "the actor's entropy bonus"),
@@ -92,8 +93,8 @@ NUMBER_RANGES: dict[str, tuple[float, bool, float, bool, str]] = {
     "max_grad_norm": (0.0, False, np.inf, False, "the gradient clip"),
     "kl_balance": (0.0, True, 1.0, True, "DreamerV2's KL balancing weight, or None"),
 }
-#: The numeric arguments that may also be None (``kl_balance``: the plain KL).
-NONE_ALLOWED = ("kl_balance",)
+#: The numeric arguments that may also be None (``kl_balance``: the plain KL; ``max_lagrange_multiplier``: unbounded).
+NONE_ALLOWED = ("kl_balance", "max_lagrange_multiplier")
 
 
 #: Each string argument's choices, and how the message that refuses another value lists them.
@@ -323,6 +324,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ``"real"`` (same config, 2 seeds) the Cost Regret at 100k fell from 0.030 to 0.018, but the final Cost
         Return was 36.0 and the Reward Return 1.69 (3.51 with ``"imagined"``): after a burst of cost the multiplier
         falls by at most ``lagrangian_learning_rate`` times the budget per update
+    :param max_lagrange_multiplier: an upper bound on the multiplier (None: unbounded), as the baselines' argument
+        of that name. The ascent sums the cost above the budget, so after a burst of cost the multiplier stays up
+        until the updates under the budget have paid the excess back, whatever ``lagrangian_learning_rate`` is (the
+        rate sets how high it goes, not for how long); with a bound it falls back from the bound within
+        ``max_lagrange_multiplier / (lagrangian_learning_rate * d')`` cost-free updates (``d'`` as above)
     :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
     :param seed_action_hold: agent steps each random action of the seed phase (before ``learning_starts``) is
         held, redrawn at every episode start; 1 draws a new uniform action every step, as SB3 and Dreamer do. A
@@ -425,6 +431,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         episode_length: int = 1000,
         lagrangian_learning_rate: float = 0.01,
         lagrangian_cost_source: str = "imagined",
+        max_lagrange_multiplier: float | None = None,
         exploration_noise: float = 0.1,
         seed_action_hold: int = 1,
         actor_learning_rate: float = 8e-5,
@@ -484,6 +491,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 "safety_threshold": safety_threshold,
                 "cost_limit": cost_limit,
                 "lagrangian_learning_rate": lagrangian_learning_rate,
+                "max_lagrange_multiplier": max_lagrange_multiplier,
                 "actor_learning_rate": actor_learning_rate,
                 "critic_learning_rate": critic_learning_rate,
                 "entropy_coef": entropy_coef,
@@ -537,6 +545,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.episode_length = episode_length
         self.lagrangian_learning_rate = lagrangian_learning_rate
         self.lagrangian_cost_source = lagrangian_cost_source
+        self.max_lagrange_multiplier = max_lagrange_multiplier
         # ``lagrangian_cost_source="real"``: the tracker's (cost, steps) at the last update, and the rate since then.
         self._real_cost_mark = (0.0, 0)
         self._real_cost_rate: float | None = None
@@ -1150,6 +1159,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                     budget=self._cost_budget,
                     learning_rate=self.lagrangian_learning_rate,
                 )
+                if self.max_lagrange_multiplier is not None:
+                    multiplier = min(multiplier, float(self.max_lagrange_multiplier))
                 policy.lagrange_multiplier.fill_(multiplier)
             metrics["lagrange_multiplier"] = policy.lagrange_multiplier.detach().clone()
         metrics["imagined_reward"] = losses.returns[0].mean().detach()

@@ -634,6 +634,26 @@ def test_lagrangian_cost_source_picks_the_rate_the_multiplier_reads(source, safe
         assert expected > 2.0  # the real cost pushes the multiplier up while the predictor sees none
 
 
+@pytest.mark.parametrize("safety_mode", ["barrier", "lagrangian"])
+def test_max_lagrange_multiplier_bounds_the_multiplier(safety_mode, tmp_path):
+    scale = {"barrier_scale": "cost"} if safety_mode == "barrier" else {}
+    kwargs = dict(safety_mode=safety_mode, lagrangian_cost_source="real", lagrangian_learning_rate=1.0, seed=0)
+    unbounded = LatentBarrierAgent("MlpPolicy", AlwaysUnsafeDotEnv(cost=2.0), **kwargs, **scale, **TINY)
+    bounded = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(cost=2.0), max_lagrange_multiplier=0.5, **kwargs, **scale, **TINY
+    )
+    for model in (unbounded, bounded):
+        model.learn(60)
+        model.policy.lagrange_multiplier.fill_(0.4)
+        model.train_step(model.replay_buffer.sample(model.batch_size))
+    # Every step cost 2, far above the budget: one step of rate 1 takes the multiplier far past the bound.
+    assert float(unbounded.policy.lagrange_multiplier) > 10.0
+    assert float(bounded.policy.lagrange_multiplier) == pytest.approx(0.5)
+    bounded.save(tmp_path / "agent")
+    loaded = LatentBarrierAgent.load(tmp_path / "agent", env=AlwaysUnsafeDotEnv(cost=2.0))
+    assert loaded.max_lagrange_multiplier == 0.5
+
+
 def test_real_cost_rate_covers_the_steps_since_the_previous_update(tmp_path):
     model = LatentBarrierAgent(
         "MlpPolicy", AlwaysUnsafeDotEnv(cost=1.0), barrier_scale="cost", lagrangian_cost_source="real", seed=0, **TINY

@@ -454,6 +454,10 @@ CASES: list[BadInput] = [
     BadInput("ctor-tau-zero", "tau=0 (the critic targets would never move)",
              construct("MlpPolicy", env_factory(), tau=0.0),
              ValueError, r"tau \(the Polyak rate of the slow critic targets\) must be a number in \(0, 1\], got 0\.0"),
+    BadInput("ctor-max-lagrange-multiplier-negative", "max_lagrange_multiplier=-1",
+             construct("MlpPolicy", env_factory(), max_lagrange_multiplier=-1.0),
+             ValueError, r"max_lagrange_multiplier \(the Lagrange multiplier's upper bound, or None\) must be a number in "
+             r"\[0, inf\), got -1\.0"),
     BadInput("ctor-kl-balance-above-one", "kl_balance=1.5",
              construct("MlpPolicy", env_factory(), kl_balance=1.5),
              ValueError, r"kl_balance \(.*\) must be a number in \[0, 1\], got 1\.5"),

@@ -129,6 +129,7 @@ def test_barrier_runs_are_compared_with_the_none_runs_of_their_own_settings():
             safety_threshold=0.1,
             cost_limit=5.0,
             lagrangian_cost_source="real",
+            max_lagrange_multiplier=5.0,
         ),
         latent("barrier", 0.03, 0.9, "barrier-beta10-hold10", barrier_coefs=[10.0] * 3, seed_action_hold=10),
         latent("barrier", 0.01, 0.9, "barrier-bs32", batch_size=32),  # no none runs with batch 32
