@@ -295,7 +295,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         steps, 3 seeds, ``barrier_coefs`` 10, ``barrier_alpha`` 0.5, ``barrier_decrease_margin`` 0.0002,
         ``cost_limit`` 25, ``benchmarks/safety_suite.py``) the training cost settled near the limit: Cost Regret
         0.049, final Cost Return 30.7 and Reward Return 7.42, against 0.16, 79.9 and 7.81 for the ``none`` mode;
-        ``cost_limit`` 10 lowered the first two to 0.030 and 9.8, and the reward to 3.51 (2 seeds)
+        ``cost_limit`` 10 lowered the first two to 0.033 and 8.5, and the reward to 2.54
     :param safety_threshold: an imagined latent is unsafe where the safety predictor's cost exceeds this (0.5: the
         midpoint of the 0/1 cost; the paper's code used 0.01 on an MSE predictor)
     :param barrier_start_labels: labels of the imagination's start states, the replayed posteriors: ``"real"`` their
@@ -321,8 +321,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ``benchmarks/safety_suite.py`` and ``benchmarks/train_log_means.py``) the imagined rate read 0.008-0.021 per
         step from 40k to 54k env steps while the real training cost was 0.046-0.049, under a budget of 0.02: the
         safety predictor's rate held the multiplier down while the policy paid more than twice the limit. With
-        ``"real"`` (same config, 2 seeds) the Cost Regret at 100k fell from 0.030 to 0.018, but the final Cost
-        Return was 36.0 and the Reward Return 1.69 (3.51 with ``"imagined"``): after a burst of cost the multiplier
+        ``"real"`` (same config, 3 seeds) the Cost Regret at 100k fell from 0.033 to 0.019, the final Cost Return
+        was 24.1 (8.5 with ``"imagined"``) and the Reward Return 1.22 (2.54): after a burst of cost the multiplier
         falls by at most ``lagrangian_learning_rate`` times the budget per update
     :param max_lagrange_multiplier: an upper bound on the multiplier (None: unbounded), as the baselines' argument
         of that name. The ascent sums the cost above the budget, so after a burst of cost the multiplier stays up
