@@ -545,14 +545,14 @@ def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = No
 LAST_EVALUATIONS = 3
 
 
-def _last_evaluations_mean(members: list[dict[str, Any]]) -> float | None:
+def _last_evaluations_mean(members: list[dict[str, Any]]) -> float:
     """The mean over ``members`` of each run's mean Cost Return over its last :data:`LAST_EVALUATIONS` periodic
-    evaluations (its ``curves``), or None when a run has fewer evaluations than that (or no curves)."""
+    evaluations (its ``curves``), or nan when a run has fewer evaluations than that (or no curves)."""
     means = []
     for run in members:
         costs = (run.get("curves") or {}).get("cost_returns") or []
         if len(costs) < LAST_EVALUATIONS:
-            return None
+            return math.nan
         means.append(statistics.fmean(costs[-LAST_EVALUATIONS:]))
     return statistics.fmean(means)
 
@@ -722,7 +722,7 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
                 f"{lagrangian['seeds']} | {barrier['cost_regret']:.4f} / {none['cost_regret']:.4f} / "
                 f"{lagrangian['cost_regret']:.4f} ({lagrangian['obs']}) | {_yes_no(tests['half_none'])} | "
                 f"{_yes_no(tests['half_lagrangian'])} | {barrier['cost_return']:.1f} | {_yes_no(tests['under_limit'])} | "
-                f"{_one_decimal(barrier['cost_return_last_evaluations'])} | "
+                f"{_score(barrier['cost_return_last_evaluations'], 1)} | "
                 f"{barrier['reward_return']:.2f} / {none['reward_return']:.2f} | {_yes_no(tests['reward'])} | "
                 f"{sum(defined)} of {len(defined)} | {claim_verdict(tests)} |"
             )
@@ -749,10 +749,6 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
         *rows,
         "",
     ]
-
-
-def _one_decimal(value: float | None) -> str:
-    return "-" if value is None else f"{value:.1f}"
 
 
 def _seed_count(seeds: int) -> str:
