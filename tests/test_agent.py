@@ -1,7 +1,9 @@
 """LatentBarrierAgent on SB3's API: learn, callbacks, save/load, evaluation, vec envs, bad inputs."""
 
 import itertools
+import re
 import warnings
+from pathlib import Path
 from typing import ClassVar
 
 import gymnasium as gym
@@ -15,7 +17,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from sb3_latent_barrier import LatentBarrierAgent, evaluate_safe_policy
+from sb3_latent_barrier import LatentBarrierAgent, SafetyEvalCallback, evaluate_safe_policy
 import sb3_latent_barrier.agent as agent_module
 from sb3_latent_barrier.barrier import barrier_loss
 
@@ -390,6 +392,37 @@ def test_safety_recall_and_precision_score_the_labels_against_the_real_costs(thr
     if labelled:
         assert 0.0 < logged["train/safety_precision"] <= 1.0
     assert not any(key in logged for key in ("train/safety_label_hits", "train/safety_real_unsafe"))
+
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def documented_logger_keys() -> set[str]:
+    """The keys in the first column of the README's "Logged keys" table (``time/...`` stands for SB3's timing keys)."""
+    section = README.read_text().split("## Logged keys", 1)[1].split("\n## ", 1)[0]
+    rows = [line.split("|")[1] for line in section.splitlines() if line.startswith("| `")]
+    return {key for row in rows for key in re.findall(r"`([^`]+)`", row)}
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(safety_mode="barrier", barrier_scale="cost", lagrangian_cost_source="real"),
+        dict(safety_mode="barrier", barrier_scale="return"),
+        dict(safety_mode="lagrangian"),
+        dict(safety_mode="none"),
+    ],
+)
+def test_every_logged_key_is_documented_in_the_readme(kwargs, tmp_path):
+    model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, **TINY, **kwargs)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(120, log_interval=1, callback=SafetyEvalCallback(DotEnv(), n_eval_episodes=1, eval_freq=60, verbose=0))
+    model.logger.dump()
+    logged = set((tmp_path / "progress.csv").read_text().splitlines()[0].split(","))
+    assert "eval/mean_cost" in logged and "train/world_model_loss" in logged
+    documented = documented_logger_keys()
+    undocumented = sorted(key for key in logged if key not in documented and not key.startswith("time/"))
+    assert not undocumented, f"logged but missing from the README's Logged keys table: {undocumented}"
 
 
 @pytest.mark.parametrize("cost_limit,rises", [(0.0, True), (1e6, False)])
