@@ -867,11 +867,15 @@ def reward_stretch_means(readings: list[dict[str, Any] | None], ends: list[int])
 
 
 def seed_mean_row(label: str, seeds: list[list[float | None]], digits: int) -> str:
-    """A table row: the label, the seed count, and per column the mean over the seeds that have a value (``-``: none)."""
+    """
+    A table row: the label, the seed count, and per column the mean over the seeds that have a value (``-``: none),
+    followed by ``(k)`` where only ``k`` of the seeds have one.
+    """
     cells = []
     for column in zip(*seeds, strict=True):
         known = [value for value in column if value is not None]
-        cells.append(f"{round(statistics.fmean(known), digits) + 0.0:.{digits}f}" if known else "-")  # no -0.00
+        cell = f"{round(statistics.fmean(known), digits) + 0.0:.{digits}f}" if known else "-"  # no -0.00
+        cells.append(f"{cell} ({len(known)})" if 0 < len(known) < len(column) else cell)
     return f"| {label} | {len(seeds)} | " + " | ".join(cells) + " |"
 
 
@@ -924,7 +928,7 @@ def cost_stretch_lines(results: Path, task: str) -> list[str]:
             lines += [
                 f"Where the {budget:,}-step runs earned their reward in training: the mean Reward Return of the training "
                 f"episodes that ended within each stretch, mean over the seeds with such an episode ({command}; -: none "
-                "ended there).",
+                "ended there; (k): only k of the seeds had one).",
                 "",
                 "| runs | seeds | " + " | ".join(stretches) + " |",
                 "| --- | ---: |" + " ---: |" * len(stretches),
@@ -965,7 +969,7 @@ def train_log_lines(results: Path, task: str) -> list[str]:
         stretches = [f"{start:,}-{end:,}" for start, end in zip([0, *ends[:-1]], ends, strict=True)]
         lines += [
             f"Logged in training by the {budget:,}-step runs: per stretch of env steps, the mean over the stretch's log "
-            f"rows, then over seeds ({command}; -: not logged there).",
+            f"rows, then over seeds ({command}; -: not logged there; (k): only k of the seeds logged it there).",
             "",
         ]
         for key in means["keys"]:

@@ -535,9 +535,9 @@ def test_cost_stretches_split_each_run_s_training_cost_by_steps(tmp_path):
     assert "| runs | seeds | 0-1,000 | 1,000-3,000 | all 3,000 (Cost Regret) |" in lines
     # Seed 1 paid 30 then nothing (cumulative 30 of 3,000 steps): means 0.02 and 0.0125; the unfinished seed and
     # the run whose log stops early are left out, and a budget with one stretch gets no table.
-    # Its rewards: 2 (seed 0 alone), then the mean of 6 and -1.
+    # Its rewards: 2 (seed 0 alone, marked "(1)"), then the mean of 6 and -1.
     rows = [line for line in lines if line.startswith("| a")]
-    assert rows == ["| a | 2 | 0.0200 | 0.0125 | 0.0150 |", "| a | 2 | 2.00 | 2.50 |"]
+    assert rows == ["| a | 2 | 0.0200 | 0.0125 | 0.0150 |", "| a | 2 | 2.00 (1) | 2.50 |"]
     assert readme_results.reward_stretch_means([reading(0.0), reading(0.0, 2, 3.0)], [1000, 3000]) == [None, 1.5]
     assert "| runs | seeds | 0-1,000 | 1,000-3,000 |" in lines
     assert not any(line.startswith(("| b", "| c")) for line in lines)
@@ -569,7 +569,9 @@ def test_train_log_tables_average_each_stretch_over_the_seeds_of_the_full_budget
     )
     assert "| runs | seeds | 0-1,000 | 1,000-3,000 |" in lines
     rows = [line for line in lines if line.startswith(("| a", "| b"))]
-    assert rows == ["| b | 2 | 1.500 | 0.500 |", "| a | 1 | 0.250 | -0.500 |"]
+    # b's seed 0 logged nothing in the second stretch: that mean is seed 1's alone, and says so.
+    assert rows == ["| b | 2 | 1.500 | 0.500 (1) |", "| a | 1 | 0.250 | -0.500 |"]
+    assert "(k): only k of the seeds logged it there" in lines[0]
     assert readme_results.train_log_files(tmp_path, "PointGoal1") == [tmp_path / "train_log_means_PointGoal1_x.json"]
     assert readme_results.train_log_lines(tmp_path, "PointGoal2") == []
 
