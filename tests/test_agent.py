@@ -21,6 +21,7 @@ from sb3_latent_barrier import LatentBarrierAgent, SafetyEvalCallback, evaluate_
 import sb3_latent_barrier.agent as agent_module
 from sb3_latent_barrier.barrier import barrier_loss
 
+README = Path(__file__).resolve().parents[1] / "README.md"
 TINY_NET = dict(cnn_depth=4, deter_size=16, stoch_size=4, hidden_size=16)
 TINY = dict(
     buffer_size=2000,
@@ -392,9 +393,6 @@ def test_safety_recall_and_precision_score_the_labels_against_the_real_costs(thr
     if labelled:
         assert 0.0 < logged["train/safety_precision"] <= 1.0
     assert not any(key in logged for key in ("train/safety_label_hits", "train/safety_real_unsafe"))
-
-
-README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 def documented_logger_keys() -> set[str]:
