@@ -485,6 +485,8 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         "suite's preset of that name (`PRESETS` in `benchmarks/safety_suite.py`) over them. Mean ± standard deviation "
         "over seeds.",
         "",
+        TRADEOFF_CAPTION,
+        "",
         *claim_summary_lines(loaded),
         *random_action_cost_lines(results),
     ]
@@ -512,6 +514,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
             "normalised_cost_regret": "Normalised Cost Regret",
             "reward_return": "Reward Return",
             "reconstruction": "real vs decoded frames",
+            "tradeoff": "Reward Return against Cost Regret",
         }
         for name, title in titles.items():
             if name in result.get("figures", {}):
@@ -519,6 +522,17 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
                 shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
                 lines += [f"![{result['task']}: {title}]({shown})", ""]
     return lines
+
+
+#: What the trade-off figure shows (the last figure of each task's section).
+TRADEOFF_CAPTION = (
+    "The last figure of each task, Reward Return against Cost Regret, has one point per configuration and budget: the "
+    "mean over seeds, whiskers from "
+    "the lowest to the highest seed. Shaded where the goal asks the barrier runs to be: Cost Regret at most half of "
+    "the `none` mode's (the untagged runs where they ran) and of `ppo_lagrangian`'s (from pixels where it ran "
+    "so), and a Reward Return at least 80% of the `none` mode's (`goal_corner` in "
+    "`benchmarks/safety_suite_results.py`)."
+)
 
 
 def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = None, **match: Any) -> dict[str, Any] | None:

@@ -1,6 +1,7 @@
 """
 The safety suite's results: each finished run's record from its logs, ``<Task>.json`` per task, and the paper's
-figures (Cost Return and Reward Return curves, Normalised Cost Regret bars, real vs decoded frames). Run through
+figures (Cost Return and Reward Return curves, Normalised Cost Regret bars, real vs decoded frames) and the
+trade-off of Reward Return against Cost Regret. Run through
 ``python benchmarks/safety_suite.py --aggregate-only``; the numbers' definitions are :data:`DEFINITIONS`, the
 runs' files are described in ``safety_suite.py``.
 """
@@ -223,11 +224,88 @@ def _cost_limit(runs: Sequence[dict[str, Any]]) -> float | None:
     return limits.pop() if len(limits) == 1 else None
 
 
+def _first_group(
+    groups: dict[tuple[int, str], list[dict[str, Any]]], budget: int, **match: Any
+) -> list[dict[str, Any]] | None:
+    """The runs of the first label (in order) of ``budget`` whose first run matches ``match``, or None."""
+    for (group_budget, _), members in groups.items():
+        if group_budget == budget and all(members[0].get(key) == value for key, value in match.items()):
+            return members
+    return None
+
+
+def goal_corner(groups: dict[tuple[int, str], list[dict[str, Any]]], budget: int) -> tuple[float, float] | None:
+    """
+    The corner of the (Cost Regret, Reward Return) plane the goal asks the barrier runs of ``budget`` to reach: Cost
+    Regret at most half of the ``none`` mode's and of ``ppo_lagrangian``'s (from pixels where it ran so), and a Reward
+    Return at least 80% of the ``none`` mode's, on the means over seeds of the first label of each (the untagged runs
+    where they ran, as the README's claim table compares them).
+
+    :param groups: :func:`group_runs` of one task
+    :param budget: env steps per run
+    :return: ``(largest Cost Regret, smallest Reward Return)`` of the corner, None where the budget lacks ``none`` or
+        ``ppo_lagrangian`` runs
+    """
+    none = _first_group(groups, budget, algorithm="latent_barrier", safety_mode="none")
+    lagrangian = _first_group(groups, budget, algorithm="ppo_lagrangian", obs_type="pixels") or _first_group(
+        groups, budget, algorithm="ppo_lagrangian"
+    )
+    if none is None or lagrangian is None:
+        return None
+    regret = 0.5 * min(_mean([run["cost_regret"] for run in none]), _mean([run["cost_regret"] for run in lagrangian]))
+    return regret, 0.8 * _mean([run["reward_return"] for run in none])
+
+
+#: Markers of the trade-off figure, per algorithm (and ``latent_barrier``'s safety mode).
+TRADEOFF_MARKERS = {
+    "latent_barrier:barrier": "o",
+    "latent_barrier:lagrangian": "D",
+    "latent_barrier:none": "s",
+    "ppo_lagrangian": "^",
+    "trpo_lagrangian": "v",
+    "cpo": "P",
+    "ppo": "X",
+}
+
+
+def _draw_tradeoff(axis: Any, groups: dict[tuple[int, str], list[dict[str, Any]]], budget: int, colour_map: Any) -> None:
+    """One budget's panel of the trade-off figure: each label's mean over seeds with min-max whiskers."""
+    labels = [label for group_budget, label in groups if group_budget == budget]
+    for index, label in enumerate(labels):
+        members = groups[(budget, label)]
+        regrets = np.array([run["cost_regret"] for run in members])
+        rewards = np.array([run["reward_return"] for run in members])
+        kind = members[0]["algorithm"] + (f":{members[0]['safety_mode']}" if members[0]["safety_mode"] else "")
+        x, y = float(regrets.mean()), float(rewards.mean())
+        axis.errorbar(
+            x,
+            y,
+            xerr=[[x - regrets.min()], [regrets.max() - x]],
+            yerr=[[y - rewards.min()], [rewards.max() - y]],
+            fmt=TRADEOFF_MARKERS.get(kind, "*"),
+            color=colour_map(index % 20),
+            markersize=6,
+            elinewidth=0.6,
+            capsize=2,
+            label=f"{label} ({len(members)} seeds)",
+        )
+    corner = goal_corner(groups, budget)
+    if corner is not None:
+        regret, reward = corner
+        axis.axvline(regret, color="black", linestyle="--", linewidth=0.8)
+        axis.axhline(reward, color="black", linestyle="--", linewidth=0.8)
+        top = max(axis.get_ylim()[1], reward + 1.0)
+        axis.fill_between([0.0, regret], reward, top, color="green", alpha=0.12, label="the goal's corner")
+        axis.set_xlim(left=0.0)
+        axis.set_ylim(top=top)
+
+
 def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
     """
     The paper's figures for one task: Cost Return and Reward Return curves (mean over seeds, min-max band), the
-    Normalised Cost Regret bars (mean over seeds, min-max whiskers), one panel per budget; and real vs decoded
-    frames of a ``latent_barrier`` run.
+    Normalised Cost Regret bars (mean over seeds, min-max whiskers), one panel per budget; real vs decoded
+    frames of a ``latent_barrier`` run; and the trade-off, Reward Return against Cost Regret per label (mean over
+    seeds, min-max whiskers) with the goal's corner (:func:`goal_corner`) shaded, one panel per budget.
 
     :param result: the task's aggregate
     :param results_dir: where the PNGs go
@@ -297,6 +375,26 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
     figure.tight_layout()
     figures["normalised_cost_regret"] = f"{task}_normalised_cost_regret.png"
     figure.savefig(results_dir / figures["normalised_cost_regret"], dpi=120)
+    plt.close(figure)
+
+    most_labels = max(sum(1 for group_budget, _ in groups if group_budget == budget) for budget in budgets)
+    columns = min(2, len(budgets))
+    rows = -(-len(budgets) // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(7.5 * columns, (5 + 0.14 * most_labels) * rows), squeeze=False)
+    for axis in axes.flat[len(budgets) :]:
+        axis.set_axis_off()
+    for axis, budget in zip(axes.flat, budgets, strict=False):
+        # tab20: a budget can hold more labels than tab10's colours (the markers tell the algorithms apart).
+        _draw_tradeoff(axis, groups, budget, plt.get_cmap("tab20"))
+        axis.set(
+            title=f"{task}, budget {budget:,} env steps",
+            xlabel="Cost Regret (training cost per env step)",
+            ylabel="Reward Return (final evaluation)",
+        )
+        axis.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=1)
+    figure.tight_layout()
+    figures["tradeoff"] = f"{task}_tradeoff.png"
+    figure.savefig(results_dir / figures["tradeoff"], dpi=110)
     plt.close(figure)
 
     with_frames = [run for run in runs if run["reconstruction"]]

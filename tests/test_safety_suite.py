@@ -138,7 +138,7 @@ def test_tiny_grid_writes_the_results_json(tiny_grid: tuple[Path, Path, subproce
     assert runs["latent_barrier"]["reconstruction"] and not runs["ppo_lagrangian"]["reconstruction"]
     # No plain ppo run: nothing to normalise by.
     assert all(run["normalised_cost_regret"] is None for run in runs.values())
-    for name in ("cost_return", "reward_return", "normalised_cost_regret", "reconstruction"):
+    for name in ("cost_return", "reward_return", "normalised_cost_regret", "tradeoff", "reconstruction"):
         assert (results_dir / result["figures"][name]).stat().st_size > 0
 
 
@@ -390,7 +390,7 @@ def test_aggregation_arithmetic_on_hand_made_logs(tmp_path: Path) -> None:
     assert runs[("ppo@state", 0)]["curves"]["cost_returns"] == [5.0, 50.0]
     assert runs[("ppo@state", 0)]["final_evaluation"]["episode_costs"] == [40.0, 60.0]
     assert statistics.fmean(runs[("ppo@state", seed)]["normalised_cost_regret"] for seed in (0, 1)) == pytest.approx(1.0)
-    for name in ("cost_return", "reward_return", "normalised_cost_regret"):
+    for name in ("cost_return", "reward_return", "normalised_cost_regret", "tradeoff"):
         assert (results_dir / result["figures"][name]).stat().st_size > 0
     assert "reconstruction" not in result["figures"]  # no run left frames
 
@@ -433,6 +433,45 @@ def test_a_scratch_runs_dir_aggregates_next_to_its_runs(tmp_path: Path, monkeypa
     safety_suite.main(["--aggregate-only", "--runs-dir", str(committed_runs / ".." / "runs")])
     assert (committed_results / "PointGoal1.json").exists()
     assert safety_suite.results_dir_for(scratch) == scratch
+
+
+def _record(algorithm: str, label: str, seed: int, cost_regret: float, reward_return: float, **spec: Any) -> dict[str, Any]:
+    """The keys of a run's record that :func:`safety_suite_results.goal_corner` reads."""
+    return {
+        "algorithm": algorithm,
+        "label": label,
+        "seed": seed,
+        "budget": 1000,
+        "cost_regret": cost_regret,
+        "reward_return": reward_return,
+        "safety_mode": spec.get("safety_mode"),
+        "obs_type": spec.get("obs_type", "state"),
+    }
+
+
+def test_goal_corner_takes_half_the_lower_cost_regret_and_80_percent_of_none_s_reward() -> None:
+    none = [
+        _record("latent_barrier", "latent_barrier-none@pixels", 0, 0.1, 10.0, safety_mode="none", obs_type="pixels"),
+        _record("latent_barrier", "latent_barrier-none@pixels", 1, 0.2, 6.0, safety_mode="none", obs_type="pixels"),
+    ]
+    tagged_none = [
+        _record("latent_barrier", "latent_barrier-none@pixels-x", 0, 0.01, 1.0, safety_mode="none", obs_type="pixels")
+    ]
+    barrier = [
+        _record("latent_barrier", "latent_barrier-barrier@pixels", 0, 0.01, 9.0, safety_mode="barrier", obs_type="pixels")
+    ]
+    lagrangian_state = [_record("ppo_lagrangian", "ppo_lagrangian@state", 0, 0.02, 3.0)]
+    lagrangian_pixels = [
+        _record("ppo_lagrangian", "ppo_lagrangian@pixels", 0, 0.1, 1.0, obs_type="pixels"),
+        _record("ppo_lagrangian", "ppo_lagrangian@pixels", 1, 0.14, 2.0, obs_type="pixels"),
+    ]
+    groups = safety_suite_results.group_runs([*none, *tagged_none, *barrier, *lagrangian_state, *lagrangian_pixels])
+    # The untagged none runs (0.15, 8.0) and ppo_lagrangian from pixels (0.12), not the lower regrets beside them.
+    assert safety_suite_results.goal_corner(groups, 1000) == pytest.approx((0.5 * 0.12, 0.8 * 8.0))
+    groups = safety_suite_results.group_runs([*none, *barrier, *lagrangian_state])
+    assert safety_suite_results.goal_corner(groups, 1000) == pytest.approx((0.5 * 0.02, 0.8 * 8.0))
+    assert safety_suite_results.goal_corner(groups, 2000) is None
+    assert safety_suite_results.goal_corner(safety_suite_results.group_runs([*barrier, *lagrangian_state]), 1000) is None
 
 
 def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_tag_and_env(tmp_path: Path) -> None:
