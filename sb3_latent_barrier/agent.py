@@ -329,9 +329,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         until the updates under the budget have paid the excess back, whatever ``lagrangian_learning_rate`` is (the
         rate sets how high it goes, not for how long); with a bound it falls back from the bound within
         ``max_lagrange_multiplier / (lagrangian_learning_rate * d')`` cost-free updates (``d'`` as above). On
-        PointGoal1 (the ``lagrangian_cost_source`` config above with ``"real"``, 2 seeds) a bound of 5 kept the
-        multiplier under 5 (unbounded, two of three seeds averaged 20-53), but the Reward Return stayed low: 1.36
-        (1.22 unbounded), at Cost Regret 0.018 and final Cost Return 18.1
+        PointGoal1 (the ``lagrangian_cost_source`` config above with ``"real"``, 3 seeds) a bound of 5 kept the
+        multiplier under 5 (unbounded, two of three seeds averaged 20-53), but the Reward Return stayed low: 2.98
+        (1.22 unbounded), while the Cost Regret rose to 0.030 (0.019), one seed earning 6.21 at 0.054
     :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
     :param seed_action_hold: agent steps each random action of the seed phase (before ``learning_starts``) is
         held, redrawn at every episode start; 1 draws a new uniform action every step, as SB3 and Dreamer do. A
