@@ -521,6 +521,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
                 path = (results / result["figures"][name]).resolve()
                 shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
                 lines += [f"![{result['task']}: {title}]({shown})", ""]
+        lines += tradeoff_lines(result)
     return lines
 
 
@@ -533,6 +534,49 @@ TRADEOFF_CAPTION = (
     "so), and a Reward Return at least 80% of the `none` mode's (`goal_corner` in "
     "`benchmarks/safety_suite_results.py`)."
 )
+
+
+#: The fewest ``latent_barrier`` runs of one budget that :func:`tradeoff_lines` gives the rank correlation for.
+TRADEOFF_MIN_RUNS = 10
+
+
+def tradeoff_lines(result: dict[str, Any]) -> list[str]:
+    """
+    Per budget of one task's aggregate with at least :data:`TRADEOFF_MIN_RUNS` ``latent_barrier`` runs (every safety
+    mode and configuration, one per seed): Spearman's rank correlation between their Cost Regret and Reward Return,
+    and, where the budget has a goal's corner (``goal_corners``), the most reward among the runs within its Cost
+    Regret bound.
+    """
+    corners = {corner["budget"]: corner for corner in result.get("goal_corners", [])}
+    lines = []
+    for budget in sorted({run["budget"] for run in result["runs"]}):
+        members = [run for run in result["runs"] if run["budget"] == budget and run["algorithm"] == "latent_barrier"]
+        if len(members) < TRADEOFF_MIN_RUNS:
+            continue
+        rho = spearman([run["cost_regret"] for run in members], [run["reward_return"] for run in members])
+        relation = "no rank relation between the two"
+        if rho != 0:
+            relation = f"the runs that paid less cost earned {'less' if rho > 0 else 'more'} reward"
+        text = (
+            f"At {budget:,} env steps, across the {len(members)} `latent_barrier` runs (every safety mode and "
+            f"configuration, one per seed), Spearman's rank correlation between Cost Regret and Reward Return is "
+            f"{rho:.2f}: {relation}."
+        )
+        corner = corners.get(budget)
+        if corner is not None:
+            bound, wanted = corner["cost_regret_at_most"], corner["reward_return_at_least"]
+            within = [run for run in members if run["cost_regret"] <= bound]
+            if within:
+                best = max(within, key=lambda run: run["reward_return"])
+                text += (
+                    f" {len(within)} of them stayed within the goal's Cost Regret bound of {bound:.4f}; the most reward "
+                    f"among those is {best['reward_return']:.2f} (`{best['label']}` seed {best['seed']}), where the goal "
+                    f"asks the barrier runs' mean for at least {wanted:.2f}."
+                )
+            else:
+                text += f" None of them stayed within the goal's Cost Regret bound of {bound:.4f}."
+        lines += [text, ""]
+    return lines
 
 
 def _group_means(runs: list[dict[str, Any]], budget: int, label: str | None = None, **match: Any) -> dict[str, Any] | None:

@@ -171,6 +171,11 @@ DEFINITIONS = {
     ),
     "wall_s": "seconds of training and evaluation, summed over the attempts up to the checkpoint each resumed from",
     "curves": "every periodic evaluation: its timestep (env steps) and mean reward and cost",
+    "goal_corners": (
+        "per budget with latent_barrier none runs and ppo_lagrangian runs: the Cost Regret the barrier runs must stay "
+        "at or under (half the lower of the none mode's and ppo_lagrangian's, from pixels where it ran so, means over "
+        "seeds of the first label of each) and the Reward Return they must reach (80% of the none mode's)"
+    ),
 }
 
 
@@ -178,7 +183,8 @@ def aggregate_task(task: str, runs_dir: Path) -> dict[str, Any]:
     """
     :param task: task name
     :param runs_dir: the suite's runs folder
-    :return: ``{"task", "env_id", "definitions", "runs", "unfinished"}`` from the logged runs of that task
+    :return: ``{"task", "env_id", "definitions", "runs", "unfinished", "goal_corners"}`` from the logged runs of that
+        task (``goal_corners``: :func:`goal_corner` per budget that has one)
     """
     runs, unfinished = [], []
     for run_json in sorted((runs_dir / task).glob("*/*/run.json")):
@@ -196,7 +202,20 @@ def aggregate_task(task: str, runs_dir: Path) -> dict[str, Any]:
         )
     runs.sort(key=lambda run: (run["budget"], run["label"], run["seed"]))
     add_normalised_cost_regret(runs)
-    return {"task": task, "env_id": task_names()[task], "definitions": DEFINITIONS, "runs": runs, "unfinished": unfinished}
+    groups = group_runs(runs)
+    corners = []
+    for budget in sorted({run["budget"] for run in runs}):
+        corner = goal_corner(groups, budget)
+        if corner is not None:
+            corners.append({"budget": budget, "cost_regret_at_most": corner[0], "reward_return_at_least": corner[1]})
+    return {
+        "task": task,
+        "env_id": task_names()[task],
+        "definitions": DEFINITIONS,
+        "runs": runs,
+        "unfinished": unfinished,
+        "goal_corners": corners,
+    }
 
 
 def group_runs(runs: Sequence[dict[str, Any]]) -> dict[tuple[int, str], list[dict[str, Any]]]:
@@ -268,8 +287,15 @@ TRADEOFF_MARKERS = {
 }
 
 
-def _draw_tradeoff(axis: Any, groups: dict[tuple[int, str], list[dict[str, Any]]], budget: int, colour_map: Any) -> None:
-    """One budget's panel of the trade-off figure: each label's mean over seeds with min-max whiskers."""
+def _draw_tradeoff(
+    axis: Any,
+    groups: dict[tuple[int, str], list[dict[str, Any]]],
+    budget: int,
+    corner: dict[str, float] | None,
+    colour_map: Any,
+) -> None:
+    """One budget's panel of the trade-off figure: each label's mean over seeds with min-max whiskers, and the goal's
+    corner (an entry of ``goal_corners``) where given."""
     labels = [label for group_budget, label in groups if group_budget == budget]
     for index, label in enumerate(labels):
         members = groups[(budget, label)]
@@ -289,9 +315,8 @@ def _draw_tradeoff(axis: Any, groups: dict[tuple[int, str], list[dict[str, Any]]
             capsize=2,
             label=f"{label} ({len(members)} seeds)",
         )
-    corner = goal_corner(groups, budget)
     if corner is not None:
-        regret, reward = corner
+        regret, reward = corner["cost_regret_at_most"], corner["reward_return_at_least"]
         axis.axvline(regret, color="black", linestyle="--", linewidth=0.8)
         axis.axhline(reward, color="black", linestyle="--", linewidth=0.8)
         top = max(axis.get_ylim()[1], reward + 1.0)
@@ -305,7 +330,7 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
     The paper's figures for one task: Cost Return and Reward Return curves (mean over seeds, min-max band), the
     Normalised Cost Regret bars (mean over seeds, min-max whiskers), one panel per budget; real vs decoded
     frames of a ``latent_barrier`` run; and the trade-off, Reward Return against Cost Regret per label (mean over
-    seeds, min-max whiskers) with the goal's corner (:func:`goal_corner`) shaded, one panel per budget.
+    seeds, min-max whiskers) with the goal's corner (``result["goal_corners"]``) shaded, one panel per budget.
 
     :param result: the task's aggregate
     :param results_dir: where the PNGs go
@@ -385,7 +410,8 @@ def draw_figures(result: dict[str, Any], results_dir: Path) -> dict[str, str]:
         axis.set_axis_off()
     for axis, budget in zip(axes.flat, budgets, strict=False):
         # tab20: a budget can hold more labels than tab10's colours (the markers tell the algorithms apart).
-        _draw_tradeoff(axis, groups, budget, plt.get_cmap("tab20"))
+        corner = next((entry for entry in result.get("goal_corners", []) if entry["budget"] == budget), None)
+        _draw_tradeoff(axis, groups, budget, corner, plt.get_cmap("tab20"))
         axis.set(
             title=f"{task}, budget {budget:,} env steps",
             xlabel="Cost Regret (training cost per env step)",

@@ -474,6 +474,49 @@ def test_goal_corner_takes_half_the_lower_cost_regret_and_80_percent_of_none_s_r
     assert safety_suite_results.goal_corner(safety_suite_results.group_runs([*barrier, *lagrangian_state]), 1000) is None
 
 
+def test_the_results_json_records_the_goal_s_corner_and_the_figure_shades_it(tmp_path: Path) -> None:
+    runs_dir, results_dir = tmp_path / "runs", tmp_path / "results"
+    for seed, (reward, cost) in enumerate([(10.0, 100.0), (6.0, 200.0)]):
+        write_run(runs_dir, "latent_barrier", seed, [(1000, [reward, reward], [0.0, 0.0])], cost, "none", "pixels")
+    write_run(runs_dir, "latent_barrier", 0, [(1000, [3.0, 3.0], [0.0, 0.0])], 10.0, "barrier", "pixels")
+    write_run(runs_dir, "ppo_lagrangian", 0, [(1000, [1.0, 1.0], [0.0, 0.0])], 20.0)
+    safety_suite.main(["--aggregate-only", "--runs-dir", str(runs_dir), "--results-dir", str(results_dir)])
+    result = json.loads((results_dir / "PointGoal1.json").read_text())
+    # Half the lower of none's 0.15 and ppo_lagrangian's 0.02; 80% of none's 8.0.
+    assert result["goal_corners"] == [
+        {"budget": 1000, "cost_regret_at_most": pytest.approx(0.01), "reward_return_at_least": pytest.approx(6.4)}
+    ]
+    assert (results_dir / result["figures"]["tradeoff"]).stat().st_size > 0
+    assert "goal_corners" in result["definitions"]
+
+
+def test_tradeoff_lines_rank_the_latent_barrier_runs_and_name_the_best_within_the_bound(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    runs = [_record("latent_barrier", "lb", seed, 0.01 * seed, float(seed), safety_mode="barrier") for seed in range(10)]
+    runs.append(_record("ppo", "ppo@state", 0, 0.0, 100.0))  # not a latent_barrier run: left out
+    corners = [{"budget": 1000, "cost_regret_at_most": 0.035, "reward_return_at_least": 6.0}]
+    lines = readme_results.tradeoff_lines({"runs": runs, "goal_corners": corners})
+    assert lines == [
+        "At 1,000 env steps, across the 10 `latent_barrier` runs (every safety mode and configuration, one per seed), "
+        "Spearman's rank correlation between Cost Regret and Reward Return is 1.00: the runs that paid less cost earned "
+        "less reward. 4 of them stayed within the goal's Cost Regret bound of 0.0350; the most reward among those is "
+        "3.00 (`lb` seed 3), where the goal asks the barrier runs' mean for at least 6.00.",
+        "",
+    ]
+    for run in runs[:10]:
+        run["reward_return"] = -run["reward_return"]
+    (line, _) = readme_results.tradeoff_lines({"runs": runs, "goal_corners": []})
+    assert "is -1.00: the runs that paid less cost earned more reward." in line and "bound" not in line
+    corners[0]["cost_regret_at_most"] = -1.0
+    assert readme_results.tradeoff_lines({"runs": runs, "goal_corners": corners})[0].endswith(
+        "None of them stayed within the goal's Cost Regret bound of -1.0000."
+    )
+    assert readme_results.tradeoff_lines({"runs": runs[:9], "goal_corners": corners}) == []
+    monkeypatch.setattr(readme_results, "TRADEOFF_MIN_RUNS", 9)
+    assert len(readme_results.tradeoff_lines({"runs": runs[:9], "goal_corners": corners})) == 2
+
+
 def test_cost_regret_is_normalised_by_the_ppo_runs_of_the_same_preset_tag_and_env(tmp_path: Path) -> None:
     evaluations = [(1000, [1.0, 1.0], [0.0, 0.0])]
     # ppo runs of three configurations (labels sorted: ppo@state, ppo@state-long, ppo@state-tiny); Cost Regret
