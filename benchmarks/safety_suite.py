@@ -83,8 +83,9 @@ Resuming and concurrency:
   step still counts in ``total_cost`` and ``cost_regret``. So a resumed run's ``training_episodes.csv`` can sum to
   less cost than ``total_cost``, and ``training_episodes`` counts only the logged episodes.
 
-Aggregation: ``--aggregate-only`` (and the end of a grid) rewrites each task's ``<Task>.json`` whole, and its
-figures, from the run folders under ``--runs-dir`` only: runs logged elsewhere drop out of it. They go to
+Aggregation: ``--aggregate-only`` (and the end of a grid, which runs it in a new process, with the code on disk
+then) rewrites each task's ``<Task>.json`` whole, and its figures, from the run folders under ``--runs-dir`` only:
+runs logged elsewhere drop out of it. They go to
 ``--results-dir``: by default ``benchmarks/results`` for the default ``--runs-dir``, and the ``--runs-dir`` itself
 for any other, so a trial grid in a scratch folder leaves the committed results as they are. The run folders are
 the source of truth (those of the paper's numbers are committed under ``benchmarks/results/safety_suite``; their
@@ -702,6 +703,29 @@ def say(line: str) -> None:
     with _SAY_LOCK:
         sys.stdout.write(line + "\n")
         sys.stdout.flush()
+
+
+def aggregate_only_command(runs_dir: Path, results_dir: Path, tasks: Sequence[str]) -> list[str]:
+    """
+    The grid aggregates in a new process, so that the results are drawn by the code on disk when the grid ends: a
+    grid can run for days, and the aggregation code can change while it runs.
+
+    :param runs_dir: the suite's runs folder
+    :param results_dir: where ``<Task>.json`` and the figures go
+    :param tasks: the task names to aggregate
+    :return: the ``--aggregate-only`` command line for them
+    """
+    return [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--aggregate-only",
+        "--runs-dir",
+        str(runs_dir),
+        "--results-dir",
+        str(results_dir),
+        "--tasks",
+        *tasks,
+    ]
 
 
 def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunSpec]:
@@ -1529,9 +1553,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     _check_frequencies(parser, options)
     if options.results_dir is None:
         options.results_dir = results_dir_for(options.runs_dir)
-    from safety_suite_results import aggregate
-
     if options.aggregate_only:
+        from safety_suite_results import aggregate
+
         tasks = options.tasks if "--tasks" in arguments else None
         try:
             written = aggregate(options.runs_dir, options.results_dir, tasks)
@@ -1560,7 +1584,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(f"{spec.task:13} {spec.label:40} seed {spec.seed:<3} {spec.budget:>9} steps  {status}")
         return
     failed = run_grid(specs, options)
-    aggregate(options.runs_dir, options.results_dir, sorted({spec.task for spec in specs}))
+    aggregate_command = aggregate_only_command(options.runs_dir, options.results_dir, sorted({spec.task for spec in specs}))
+    if subprocess.run(aggregate_command).returncode != 0:
+        raise SystemExit(f"The aggregation failed; rerun it once fixed: {' '.join(aggregate_command)}")
     if failed:
         raise SystemExit(
             f"{len(failed)} run(s) failed: " + ", ".join(f"{spec.task} {spec.label} seed {spec.seed}" for spec in failed)

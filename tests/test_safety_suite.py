@@ -680,6 +680,32 @@ def test_a_grid_leaves_a_run_whose_checkpoints_are_missing_as_it_is(
     assert safety_suite.run_status(run_dir) == "new"
 
 
+def test_a_grid_aggregates_in_a_new_process_with_the_code_on_disk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A grid can run for days: its aggregation runs ``--aggregate-only`` anew, not the code the grid started with."""
+    run_dir = write_run(tmp_path, "ppo", 0, [(0, [0.0, 0.0], [0.0, 0.0])], 10.0, finished=True)
+    commands: list[list[str]] = []
+    real_run = subprocess.run  # safety_suite.subprocess is this module
+
+    def run(command: list[str]) -> subprocess.CompletedProcess:
+        commands.append(command)
+        return real_run(command, capture_output=True, text=True)
+
+    monkeypatch.setattr(safety_suite.subprocess, "run", run)
+    results = tmp_path / "results"
+    grid = ["--tasks", "PointGoal1", "--algorithms", "ppo", "--seeds", "0", "--budgets", "1000", "--runs-dir", str(tmp_path)]
+    safety_suite.main([*grid, "--results-dir", str(results)])
+    assert safety_suite.run_status(run_dir) == "done"
+    assert commands == [
+        [sys.executable, str(SUITE), "--aggregate-only", "--runs-dir", str(tmp_path), "--results-dir", str(results),
+         "--tasks", "PointGoal1"]
+    ]  # fmt: skip
+    assert [run["algorithm"] for run in json.loads((results / "PointGoal1.json").read_text())["runs"]] == ["ppo"]
+    # An aggregation that fails says so, with the command to rerun.
+    monkeypatch.setattr(safety_suite.subprocess, "run", lambda command: subprocess.CompletedProcess(command, 1))
+    with pytest.raises(SystemExit, match=r"The aggregation failed; rerun it once fixed: .* --aggregate-only --runs-dir"):
+        safety_suite.main([*grid, "--results-dir", str(results)])
+
+
 def test_csv_log_truncation_drops_redone_steps_and_torn_lines(tmp_path: Path) -> None:
     log = safety_suite.CsvLog(tmp_path / "log.csv", safety_suite.TRAINING_COLUMNS)
     for step in (10, 20, 30):
