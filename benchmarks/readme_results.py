@@ -504,6 +504,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         lines += cost_stretch_lines(results, result["task"])
         lines += train_log_lines(results, result["task"])
         lines += barrier_balance_lines(results, result["task"])
+        lines += barrier_precision_lines(results, result["task"])
         lines += [runs_on_line(result["runs"]), ""]
         if result.get("unfinished"):
             count = len(result["unfinished"])
@@ -1097,6 +1098,53 @@ def barrier_balance_lines(results: Path, task: str) -> list[str]:
                 cells.append(f"{statistics.fmean(values):.3g}{fewer}" if values else "-")
             lines.append(f"| {step:,} | {len(entries)} | " + " | ".join(cells) + " |")
         lines.append("")
+    return lines
+
+
+def barrier_precision_lines(results: Path, task: str) -> list[str]:
+    """
+    Whether bf16 autocast blurred the barrier of the task's runs: a row per checkpoint of the
+    ``barrier_precision_<Task>_*.json`` files (``benchmarks/barrier_precision.py``).
+    """
+    loaded = [json.loads(path.read_text()) for path in sorted(results.glob(f"barrier_precision_{task}_*.json"))]
+    lines: list[str] = []
+    for result in loaded:
+        entries = sorted(result["checkpoints"], key=lambda entry: (entry["label"] or "", entry["run_seed"] or 0))
+        lines += [
+            f"Whether bf16 autocast blurs the barrier: at each checkpoint, {result['batches']} replayed batches, the "
+            "posteriors in fp32, then one update's behaviour losses in fp32 and in bf16 from them with the same "
+            "imagination noise, nothing stepped. `B` error: `B` on the fp32 imagined latents read under bf16 "
+            "against fp32, mean absolute difference, of `B` and of its step `B(s_t) - B(s_{t-1})`, beside that "
+            "step's standard deviation; hinges: transitions whose decrease hinge is active in one precision only; "
+            "labels: imagined latents labelled unsafe in one precision only; cosines: between the actor's gradients "
+            f"in the two precisions (`{result['command']}`; machine: {result['machine']['cpu_model']}).",
+            "",
+            "| label | seed | steps | step std of `B` | `B` error | step error | hinges disagreeing | labels disagreeing | "
+            "cosine of -J's gradients | cosine of the barrier term's | barrier gradient norm, bf16 / fp32 | "
+            "`beta . L_b`, fp32 / bf16 |",
+            "| --- | ---: | ---: |" + " ---: |" * 8 + " --- |",
+        ]
+        for entry in entries:
+            same = entry["same_features"]
+            lines.append(
+                f"| `{entry['label']}` | {entry['run_seed']} | {entry['num_timesteps']:,} | {same['step_std']:.2g} | "
+                f"{same['b_error']:.2g} | {same['step_error']:.2g} | {same['hinge_disagreement']:.2%} | "
+                f"{entry['label_disagreement']:.3%} | {entry['return_grad_cosine']:.4f} | "
+                f"{entry['barrier_grad_cosine']:.4f} | {entry['barrier_grad_norm_ratio']:.3f} | "
+                f"{entry['first']['barrier_loss']:.3g} / {entry['second']['barrier_loss']:.3g} |"
+            )
+        step_share = max(entry["same_features"]["step_error"] / entry["same_features"]["step_std"] for entry in entries)
+        lines += [
+            "",
+            f"bf16 moves the step of `B` by at most {step_share:.0%} of its spread, the decrease hinges of at most "
+            f"{max(entry['same_features']['hinge_disagreement'] for entry in entries):.2%} of the transitions flip, "
+            "and the barrier term's gradient on the actor keeps a cosine of at least "
+            f"{min(entry['barrier_grad_cosine'] for entry in entries):.4f} with fp32's (the return's: "
+            f"{min(entry['return_grad_cosine'] for entry in entries):.4f}). The labels of at most "
+            f"{max(entry['label_disagreement'] for entry in entries):.3%} of the imagined latents differ, which can "
+            "still move `beta . L_b`: its unsafe term is a mean over the few latents labelled unsafe.",
+            "",
+        ]
     return lines
 
 
