@@ -192,25 +192,44 @@ def measure(checkpoints: Sequence[Path], replay_buffer: Path | None, batches: in
     return results
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].strip())
+def checkpoint_parser(description: str) -> argparse.ArgumentParser:
+    """The options of a benchmark on a run's checkpoints: ``--checkpoints``, ``--batches``, ``--seed``,
+    ``--threads`` and ``--json``."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--checkpoints", type=Path, nargs="+", required=True, help="rl_model_<N>_steps.zip files")
-    parser.add_argument(
-        "--replay-buffer", type=Path, help="one replay buffer for every checkpoint (default: each one's own beside it)"
-    )
     parser.add_argument("--batches", type=int, default=4, help="replayed batches per checkpoint")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the batches drawn")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the batches drawn (and of the imagination noise)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--task", help="the run's task, recorded (the README groups files by task and label)")
-    parser.add_argument("--label", help="the run's suite label, recorded")
-    parser.add_argument("--run-seed", type=int, help="the run's seed, recorded")
     parser.add_argument("--json", type=Path, help="write the results here")
+    return parser
+
+
+def parse_checkpoint_options(
+    parser: argparse.ArgumentParser, argv: Sequence[str] | None
+) -> tuple[argparse.Namespace, dict[str, Any]]:
+    """
+    Parse the options of :func:`checkpoint_parser`'s parser, check them and set the torch threads.
+
+    :return: the options and the machine record (CPU model, torch threads and version, load average at start)
+    """
     args = parser.parse_args(argv)
     if args.batches < 1:
         parser.error(f"--batches must be at least 1, got {args.batches}.")
     th.set_num_threads(args.threads)
     machine = {"cpu_model": cpu_model(), "torch_threads": th.get_num_threads(), "torch_version": th.__version__}
     machine["load_average_at_start"] = load_average()
+    return args, machine
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = checkpoint_parser(__doc__.split("\n\n")[0].strip())
+    parser.add_argument(
+        "--replay-buffer", type=Path, help="one replay buffer for every checkpoint (default: each one's own beside it)"
+    )
+    parser.add_argument("--task", help="the run's task, recorded (the README groups files by task and label)")
+    parser.add_argument("--label", help="the run's suite label, recorded")
+    parser.add_argument("--run-seed", type=int, help="the run's seed, recorded")
+    args, machine = parse_checkpoint_options(parser, argv)
     result = {
         "command": shlex.join(["python", "benchmarks/barrier_balance.py", *(sys.argv[1:] if argv is None else argv)]),
         "task": args.task,

@@ -25,7 +25,6 @@ Each checkpoint reads the replay buffer saved beside it (``rl_model_replay_buffe
 
 from __future__ import annotations
 
-import argparse
 import re
 import shlex
 import statistics
@@ -36,8 +35,8 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from barrier_balance import checkpoint_steps
-from machine import cpu_model, load_average, report
+from barrier_balance import checkpoint_parser, checkpoint_steps, parse_checkpoint_options
+from machine import report
 
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.barrier import decrease_hinge
@@ -187,18 +186,7 @@ def measure(checkpoints: Sequence[Path], batches: int, seed: int) -> list[dict[s
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].strip())
-    parser.add_argument("--checkpoints", type=Path, nargs="+", required=True, help="rl_model_<N>_steps.zip files")
-    parser.add_argument("--batches", type=int, default=4, help="replayed batches per checkpoint")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the batches and the imagination noise")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--json", type=Path, help="write the results here")
-    args = parser.parse_args(argv)
-    if args.batches < 1:
-        parser.error(f"--batches must be at least 1, got {args.batches}.")
-    th.set_num_threads(args.threads)
-    machine = {"cpu_model": cpu_model(), "torch_threads": th.get_num_threads(), "torch_version": th.__version__}
-    machine["load_average_at_start"] = load_average()
+    args, machine = parse_checkpoint_options(checkpoint_parser(__doc__.split("\n\n")[0].strip()), argv)
     result = {
         "command": shlex.join(["python", "benchmarks/barrier_precision.py", *(sys.argv[1:] if argv is None else argv)]),
         "checkpoints": measure(args.checkpoints, args.batches, args.seed),
