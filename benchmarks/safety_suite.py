@@ -1585,12 +1585,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     failed = run_grid(specs, options)
     aggregate_command = aggregate_only_command(options.runs_dir, options.results_dir, sorted({spec.task for spec in specs}))
-    if subprocess.run(aggregate_command).returncode != 0:
-        raise SystemExit(f"The aggregation failed; rerun it once fixed: {' '.join(aggregate_command)}")
+    problems = []
     if failed:
-        raise SystemExit(
+        problems.append(
             f"{len(failed)} run(s) failed: " + ", ".join(f"{spec.task} {spec.label} seed {spec.seed}" for spec in failed)
         )
+    if subprocess.run(aggregate_command).returncode != 0:
+        problems.append(f"The aggregation failed; rerun it once fixed: {' '.join(aggregate_command)}")
+    if problems:
+        raise SystemExit(". ".join(problems))
 
 
 if __name__ == "__main__":
