@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import re
 import shlex
-import statistics
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,7 +34,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from barrier_balance import checkpoint_parser, checkpoint_steps, parse_checkpoint_options
+from barrier_balance import checkpoint_parser, checkpoint_steps, mean_over_defined, parse_checkpoint_options
 from machine import report
 
 from sb3_latent_barrier import LatentBarrierAgent
@@ -145,8 +144,7 @@ def mean_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if isinstance(value, dict):
             means[key] = mean_rows([row[key] for row in rows])
         else:
-            defined = [row[key] for row in rows if not np.isnan(row[key])]
-            means[key] = statistics.fmean(defined) if defined else float("nan")
+            means[key] = mean_over_defined([row[key] for row in rows])
     return means
 
 
