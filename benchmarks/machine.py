@@ -18,6 +18,28 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def cpu_family_model(cpuinfo: str | None = None) -> str | None:
+    """The CPU's family and model numbers, as ``family 26 model 2``: CPUs that share a model name (``AMD EPYC``
+    on a virtual machine) can be different generations, and so differ in speed.
+
+    :param cpuinfo: the text of ``/proc/cpuinfo`` (read from the machine when ``None``)
+    :return: the numbers of its first processor, None where ``/proc/cpuinfo`` does not give both (not Linux, not x86)
+    """
+    if cpuinfo is None:
+        path = Path("/proc/cpuinfo")
+        if not path.exists():
+            return None
+        cpuinfo = path.read_text()
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            break  # the first processor's block ends
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    family, model = fields.get("cpu family"), fields.get("model")
+    return f"family {family} model {model}" if family and model else None
+
+
 def load_average() -> list[float] | None:
     """The 1, 5 and 15 minute load averages, where the OS gives them."""
     return list(os.getloadavg()) if hasattr(os, "getloadavg") else None

@@ -822,11 +822,14 @@ def _steps_range(values: list[int]) -> str:
 
 
 def _machine_name(machine: dict[str, Any], precision: str | None = None) -> str:
-    """CPU (with its vector instructions where the run recorded them), cores and torch threads, the precision where the
-    run recorded it (else ``precision``, where known), and the GPU where one ran it."""
+    """CPU (with its family and model numbers and its vector instructions where the run recorded them), cores and
+    torch threads, the precision where the run recorded it (else ``precision``, where known), and the GPU where one
+    ran it."""
     details = f"{machine['cpu_count']} cores, {machine['torch_threads']} torch threads"
     if machine.get("cpu_capability"):
         details = f"{machine['cpu_capability']}, {details}"
+    if machine.get("cpu_family_model"):
+        details = f"{machine['cpu_family_model']}, {details}"
     precision = machine.get("precision", precision)
     if precision is not None:
         details += f", {precision}"

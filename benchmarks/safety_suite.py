@@ -127,7 +127,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_latent_barrier.safety import evaluate_safe_policy
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import cpu_model, load_average
+from machine import cpu_family_model, cpu_model, load_average
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -807,14 +807,15 @@ def machine_record(device: Any, precision: str) -> dict[str, Any]:
     """
     :param device: the model's torch device
     :param precision: the precision the model's updates run in (``model_precision``)
-    :return: what ran the run: CPU model and the vector instructions torch uses on it (``AVX2``, ``AVX512``: CPUs
-        of one model name can differ in these, and so in speed), torch threads, GPU (when used), precision, versions,
-        load average
+    :return: what ran the run: CPU model name, its family and model numbers (where the OS gives them) and the vector
+        instructions torch uses on it (``AVX2``, ``AVX512``: CPUs of one model name can differ in these, and so in
+        speed), torch threads, GPU (when used), precision, versions, load average
     """
     import torch as th
 
     record: dict[str, Any] = {
         "cpu": cpu_model(),
+        "cpu_family_model": cpu_family_model(),
         "cpu_capability": th.backends.cpu.get_cpu_capability(),
         "cpu_count": os.cpu_count(),
         "torch_threads": th.get_num_threads(),

@@ -64,7 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs_bullet  # noqa: F401  (registers the SafetyBullet tasks)
 from envs_bullet.wrappers import ActionRepeat
-from machine import cpu_model, load_average, report
+from machine import cpu_family_model, cpu_model, load_average, report
 from sb3_latent_barrier import LatentBarrierAgent
 from sb3_latent_barrier.agent import bf16_supported
 from sb3_latent_barrier.buffers import SequenceSamples
@@ -432,6 +432,7 @@ def machine_info(use_bf16: bool) -> dict[str, Any]:
     """
     return {
         "cpu_model": cpu_model(),
+        "cpu_family_model": cpu_family_model(),
         "logical_cpus": os.cpu_count(),
         "torch_threads": th.get_num_threads(),
         "torch_version": th.__version__,

@@ -196,6 +196,13 @@ def test_runs_on_line_says_which_machine_ran_which_runs():
         ". EPYC (AVX2, 2 cores, 1 torch threads, fp32): `latent_barrier-barrier@pixels` at 10,000 steps, seed 3. "
         in readme_results.runs_on_line(runs)
     )
+    # and by their family and model numbers, where recorded: one model name can cover several generations
+    zen5 = {**epyc, "cpu_family_model": "family 26 model 2", "cpu_capability": "AVX512"}
+    runs.append({**_run("latent_barrier", "barrier", "pixels", 0.1, 1.0, 1.0, seed=4), "machine": zen5})
+    assert (
+        ". EPYC (family 26 model 2, AVX512, 2 cores, 1 torch threads, fp32): `latent_barrier-barrier@pixels` at "
+        "10,000 steps, seed 4." in readme_results.runs_on_line(runs)
+    )
 
 
 def test_only_the_suites_task_files_make_the_safety_benchmark_section(tmp_path):

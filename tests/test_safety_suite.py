@@ -30,6 +30,7 @@ import train_log_means  # noqa: E402
 import readme_results  # noqa: E402
 import safety_suite  # noqa: E402
 import safety_suite_results  # noqa: E402
+from machine import cpu_family_model  # noqa: E402
 
 #: 64-step episodes (32 agent steps at action repeat 2), so that checkpoints every 128 steps fall on episode
 #: boundaries; the tiny preset's sizes; 2 evaluation episodes.
@@ -579,6 +580,13 @@ def test_the_machine_record_names_the_precision_the_updates_ran_in() -> None:
     record = safety_suite.machine_record(th.device("cpu"), "bf16")
     assert record["precision"] == "bf16" and record["device"] == "cpu" and "gpu" not in record
     assert record["cpu_capability"] == th.backends.cpu.get_cpu_capability()  # e.g. AVX2 or AVX512
+    assert record["cpu_family_model"] == cpu_family_model()  # e.g. family 26 model 2; None off x86 Linux
+
+
+def test_the_cpu_family_and_model_come_from_the_first_processor_of_cpuinfo() -> None:
+    cpuinfo = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n\n"
+    assert cpu_family_model(cpuinfo + cpuinfo.replace("26", "25")) == "family 26 model 2"
+    assert cpu_family_model("processor\t: 0\nmodel name\t: ARMv8\n") is None  # no family: not x86
 
 
 def test_cost_regret_so_far_reads_runs_at_equal_steps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
