@@ -8,14 +8,29 @@ import platform
 from pathlib import Path
 
 
+def first_processor_fields(cpuinfo: str | None = None) -> dict[str, str]:
+    """
+    :param cpuinfo: the text of ``/proc/cpuinfo`` (read from the machine when ``None``)
+    :return: the fields of its first processor's block (``model name``, ``cpu family``, ...), empty where the OS has
+        no ``/proc/cpuinfo``
+    """
+    if cpuinfo is None:
+        path = Path("/proc/cpuinfo")
+        if not path.exists():
+            return {}
+        cpuinfo = path.read_text()
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            break  # the first processor's block ends
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    return fields
+
+
 def cpu_model() -> str:
     """The CPU's model name from ``/proc/cpuinfo`` (``platform.processor()`` elsewhere)."""
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
+    return first_processor_fields().get("model name") or platform.processor() or "unknown"
 
 
 def cpu_family_model(cpuinfo: str | None = None) -> str | None:
@@ -25,17 +40,7 @@ def cpu_family_model(cpuinfo: str | None = None) -> str | None:
     :param cpuinfo: the text of ``/proc/cpuinfo`` (read from the machine when ``None``)
     :return: the numbers of its first processor, None where ``/proc/cpuinfo`` does not give both (not Linux, not x86)
     """
-    if cpuinfo is None:
-        path = Path("/proc/cpuinfo")
-        if not path.exists():
-            return None
-        cpuinfo = path.read_text()
-    fields: dict[str, str] = {}
-    for line in cpuinfo.splitlines():
-        if not line.strip():
-            break  # the first processor's block ends
-        key, _, value = line.partition(":")
-        fields.setdefault(key.strip(), value.strip())
+    fields = first_processor_fields(cpuinfo)
     family, model = fields.get("cpu family"), fields.get("model")
     return f"family {family} model {model}" if family and model else None
 
