@@ -569,9 +569,10 @@ def tradeoff_lines(result: dict[str, Any]) -> list[str]:
             within = [run for run in members if run["cost_regret"] <= bound]
             if within:
                 best = max(within, key=lambda run: run["reward_return"])
+                most = _mean_std([best["reward_return"]], 2)  # no -0.00
                 text += (
                     f" {len(within)} of them stayed within the goal's Cost Regret bound of {bound:.4f}; the most reward "
-                    f"among those is {best['reward_return']:.2f} (`{best['label']}` seed {best['seed']}), where the goal "
+                    f"among those is {most} (`{best['label']}` seed {best['seed']}), where the goal "
                     f"asks the barrier runs' mean for at least {wanted:.2f}."
                 )
             else:

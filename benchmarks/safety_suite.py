@@ -732,7 +732,7 @@ def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunS
     """
     Run every unfinished run of the grid, each in its own process (``run-one``), ``options.jobs`` at a time;
     each process's output goes to its ``stdout.log``. Runs whose lock another process holds are skipped and
-    reported as running elsewhere (not as failures).
+    reported as running elsewhere (not as failures), as are runs another process finished after the grid started.
 
     :param specs: the runs
     :param options: the grid's options
@@ -752,6 +752,9 @@ def run_grid(specs: Sequence[RunSpec], options: argparse.Namespace) -> list[RunS
         if status == RUNNING_ELSEWHERE:
             say(f"{name} {RUNNING_ELSEWHERE} (another process holds {run_dir / LOCK_NAME}): skipped")
             return RUNNING_ELSEWHERE
+        if status == "done":  # another process finished it after this grid started
+            say(f"{name} finished by another process since this grid started: skipped")
+            return "done"
         step = checkpointed_step(run_dir) if status.startswith(CHECKPOINTS_MISSING) else None
         if step is not None:
             say(f"{name} not started: {checkpoints_missing_message(run_dir, step)}")

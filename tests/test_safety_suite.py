@@ -509,6 +509,9 @@ def test_tradeoff_lines_rank_the_latent_barrier_runs_and_name_the_best_within_th
         run["reward_return"] = -run["reward_return"]
     (line, _) = readme_results.tradeoff_lines({"runs": runs, "goal_corners": []})
     assert "is -1.00: the runs that paid less cost earned more reward." in line and "bound" not in line
+    runs[0]["reward_return"] = -0.004  # rounds to zero: written 0.00, not -0.00
+    (line, _) = readme_results.tradeoff_lines({"runs": runs, "goal_corners": corners})
+    assert "the most reward among those is 0.00 (`lb` seed 0)," in line
     corners[0]["cost_regret_at_most"] = -1.0
     assert readme_results.tradeoff_lines({"runs": runs, "goal_corners": corners})[0].endswith(
         "None of them stayed within the goal's Cost Regret bound of -1.0000."
@@ -660,6 +663,29 @@ def test_a_locked_run_is_left_to_the_process_holding_it(tmp_path: Path, capsys: 
     finally:
         os.close(lock)
     assert safety_suite.run_status(run_dir) == "new"
+
+
+def test_a_run_finished_by_another_grid_is_skipped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spec = safety_suite.RunSpec(
+        task="PointGoal1", algorithm="ppo", safety_mode=None, obs_type="state", seed=0, budget=BUDGET, preset="tiny"
+    )
+    run_dir = spec.run_dir(tmp_path)
+    statuses = iter(["new", "done"])  # pending when the grid starts, finished elsewhere when its turn comes
+    monkeypatch.setattr(safety_suite, "run_status", lambda _run_dir: next(statuses))
+
+    def no_process(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("a finished run was started again")
+
+    monkeypatch.setattr(safety_suite.subprocess, "run", no_process)
+    failed = safety_suite.run_grid([spec], SimpleNamespace(runs_dir=tmp_path, threads=0, jobs=1))
+    output = capsys.readouterr().out
+    assert failed == []
+    assert "0 of 1 runs already finished; 1 to run." in output
+    assert f"[PointGoal1 ppo@state-tiny seed 0 {BUDGET} steps] finished by another process since this grid started" in output
+    assert "finished in" not in output and "running elsewhere" not in output
+    assert not (run_dir / "stdout.log").exists()
 
 
 def test_a_grid_leaves_a_run_whose_checkpoints_are_missing_as_it_is(
