@@ -836,13 +836,15 @@ def machine_record(device: Any, precision: str) -> dict[str, Any]:
 def lagrange_multiplier(model: Any) -> float | None:
     """
     :param model: a trained algorithm
-    :return: its Lagrange multiplier (the baselines' or the agent's ``lagrangian`` mode's), None without one
+    :return: its Lagrange multiplier (the baselines', or the agent's where it moves one: the ``lagrangian`` mode and
+        ``barrier_scale="cost"``), None without one
     """
     multiplier = getattr(model, "lagrange_multiplier", None)
     if multiplier is not None and hasattr(multiplier, "value"):
         return float(multiplier.value)
     policy_multiplier = getattr(getattr(model, "policy", None), "lagrange_multiplier", None)
-    if policy_multiplier is not None and getattr(model, "safety_mode", None) == "lagrangian":
+    moved = getattr(model, "safety_mode", None) == "lagrangian" or getattr(model, "barrier_scale", None) == "cost"
+    if policy_multiplier is not None and moved:
         return float(policy_multiplier)
     return None
 

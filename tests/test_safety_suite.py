@@ -586,6 +586,21 @@ def test_the_machine_record_names_the_precision_the_updates_ran_in() -> None:
     assert record["cpu_family_model"] == cpu_family_model()  # e.g. family 26 model 2; None off x86 Linux
 
 
+def test_the_evaluations_record_the_multiplier_of_every_run_that_moves_one() -> None:
+    baseline = SimpleNamespace(lagrange_multiplier=SimpleNamespace(value=2.5))
+    assert safety_suite.lagrange_multiplier(baseline) == 2.5
+
+    def agent(safety_mode: str, barrier_scale: str) -> SimpleNamespace:
+        policy = SimpleNamespace(lagrange_multiplier=th.tensor(1.5))
+        return SimpleNamespace(policy=policy, safety_mode=safety_mode, barrier_scale=barrier_scale)
+
+    assert safety_suite.lagrange_multiplier(agent("lagrangian", "constant")) == 1.5
+    assert safety_suite.lagrange_multiplier(agent("barrier", "cost")) == 1.5  # the barrier's weight is 1 + lambda
+    assert safety_suite.lagrange_multiplier(agent("barrier", "constant")) is None  # held at 0, read by nothing
+    assert safety_suite.lagrange_multiplier(agent("none", "constant")) is None
+    assert safety_suite.lagrange_multiplier(SimpleNamespace(policy=SimpleNamespace())) is None  # e.g. ppo
+
+
 def test_the_cpu_family_and_model_come_from_the_first_processor_of_cpuinfo() -> None:
     cpuinfo = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n\n"
     assert cpu_family_model(cpuinfo + cpuinfo.replace("26", "25")) == "family 26 model 2"
