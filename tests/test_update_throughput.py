@@ -10,6 +10,7 @@ import statistics
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -327,3 +328,40 @@ def test_torch_compile_without_a_cpu_compiler_is_refused(monkeypatch):
     with pytest.raises(ValueError, match=r"torch_compile=True on the CPU needs the C\+\+ compiler .*torch_compile=False"):
         LatentBarrierAgent("CnnPolicy", DotEnv(), torch_compile=True, device="cpu", **TINY)
     LatentBarrierAgent("CnnPolicy", DotEnv(), torch_compile=False, device="cpu", **TINY)
+
+
+def test_decoder_precision_benchmark_writes_its_json_and_restores_the_decoder(tmp_path):
+    """benchmarks/decoder_precision.py on a tiny agent (schema and arithmetic, not speed), and its fp32 wrapper."""
+    sys.path.insert(0, str(BENCHMARK.parent))
+    import decoder_precision
+
+    out = tmp_path / "decoder_precision.json"
+    threads = th.get_num_threads()
+    try:
+        results = decoder_precision.main(["--tiny", "--layers", "2", "2,6", "--repeats", "2", "--json", str(out)])
+        with pytest.raises(SystemExit, match="transposed convolutions are at \\[2, 4, 6\\]"):
+            decoder_precision.main(["--tiny", "--layers", "3"])
+        with pytest.raises(SystemExit, match="give comma-separated layer indices"):
+            decoder_precision.main(["--tiny", "--layers", "two"])
+    finally:
+        th.set_num_threads(threads)
+    assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    variants = results["variants"]
+    assert list(variants) == ["all bf16", "fp32 net[2]", "fp32 net[2],net[6]"]
+    assert [entry["fp32_layers"] for entry in variants.values()] == [[], [2], [2, 6]]
+    for entry in variants.values():
+        assert len(entry["s_per_update_all"]) == 2
+        assert entry["s_per_update"] == statistics.median(entry["s_per_update_all"])
+        assert math.isclose(entry["ratio"], entry["s_per_update"] / variants["all bf16"]["s_per_update"])
+
+    # The wrapper runs its layer in fp32 under autocast, and unwrapping gives back the very same layer.
+    decoder = ConvDecoder(16, (3, 64, 64), depth=4)
+    layer = decoder.net[2]
+    decoder_precision.use_fp32(SimpleNamespace(policy=decoder), (2,))
+    assert isinstance(decoder.net[2], decoder_precision.Fp32Layer) and decoder.net[2].layer is layer
+    assert decoder_precision.transposed_layers(decoder) == [2, 4, 6]  # a wrapped layer is still one of them
+    with th.autocast("cpu", dtype=th.bfloat16):
+        assert decoder.net[2](th.zeros(1, 16, 5, 5, dtype=th.bfloat16)).dtype == th.float32
+        assert layer(th.zeros(1, 16, 5, 5)).dtype == th.bfloat16
+    decoder_precision.use_fp32(SimpleNamespace(policy=decoder), ())
+    assert decoder.net[2] is layer
