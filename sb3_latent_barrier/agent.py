@@ -53,8 +53,11 @@ from sb3_latent_barrier.behavior import (
     discounted_cost_budget,
     frozen,
     imagine,
+    MULTIPLIER_UPDATES,
+    PIDLagrangeState,
     lagrange_update,
     lambda_return,
+    pid_lagrange_update,
     return_scale_update,
     trajectory_weights,
 )
@@ -83,6 +86,7 @@ NUMBER_RANGES: dict[str, tuple[float, bool, float, bool, str]] = {
     "cost_limit": (0.0, True, np.inf, False, "the per-episode cost limit d"),
     "lagrangian_learning_rate": (0.0, True, np.inf, False, "the Lagrange multiplier's step size"),
     "max_lagrange_multiplier": (0.0, True, np.inf, False, "the Lagrange multiplier's upper bound, or None"),
+    "pid_smoothing": (0.0, True, 1.0, False, "the EMA weight of the past in the PID rule's P and D inputs"),
     "actor_learning_rate": (0.0, False, np.inf, False, "the actor's learning rate"),
     "critic_learning_rate": (0.0, False, np.inf, False, "the critic's learning rate"),
     "entropy_coef": (0.0, True, np.inf, False, "the actor's entropy bonus"),
@@ -119,6 +123,10 @@ ARGUMENT_CHOICES: dict[str, tuple[tuple[str, ...], str]] = {
         BARRIER_NEXT_STATES,
         "'sample' (the sampled imagined latent) or 'expected' (E(s_t | s_{t-1}), the prior's mean, as eq. eq:barrier "
         "writes the decrease condition)",
+    ),
+    "lagrange_multiplier_update": (
+        MULTIPLIER_UPDATES,
+        "'gradient' (projected gradient ascent) or 'pid' (the PID Lagrangian of Stooke et al. 2020)",
     ),
     "precision": (PRECISIONS, f"one of {', '.join(PRECISIONS)}"),
 }
@@ -332,6 +340,18 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         PointGoal1 (the ``lagrangian_cost_source`` config above with ``"real"``, 3 seeds) a bound of 5 kept the
         multiplier under 5 (unbounded, two of three seeds averaged 20-53), but the Reward Return stayed low: 2.98
         (1.22 unbounded), while the Cost Regret rose to 0.030 (0.019), one seed earning 6.21 at 0.054
+    :param lagrange_multiplier_update: the rule that moves the multiplier after every update, as the baselines'
+        argument of that name: ``"gradient"``, the projected ascent of ``lagrangian_learning_rate``; ``"pid"``, the PID
+        Lagrangian of Stooke et al. (2020), ``lambda = max(0, K_P Delta + K_I I + K_D (J_c - J_c,prev)_+)`` with
+        ``Delta = J_c - d'`` (``J_c`` and ``d'`` as for ``lagrangian_learning_rate``) and the integral
+        ``I <- max(0, I + Delta)`` (:func:`~sb3_latent_barrier.behavior.pid_lagrange_update`). The ascent is its
+        integral-only case (``K_I = lagrangian_learning_rate``); the integral is what keeps the multiplier up after a
+        burst of cost, and the proportional term presses only while the cost is above the budget
+    :param pid_gains: ``(K_P, K_I, K_D)`` of the PID rule (the baselines' defaults, OmniSafe's: 0.1, 0.01, 0.01). Its
+        ``J_c`` is a cost value over ``1 / (1 - gamma)`` steps, about a tenth of a 1000-step episode's cost at
+        ``gamma`` 0.99, so the same gains press about a tenth as hard as on the baselines' episode costs
+    :param pid_smoothing: EMA weight of the past in the PID rule's P and D inputs, in ``[0, 1)``, advanced once per
+        update (OmniSafe: 0.95)
     :param exploration_noise: std of the Gaussian noise added to the actor's sampled action (the paper's code: 0.1)
     :param seed_action_hold: agent steps each random action of the seed phase (before ``learning_starts``) is
         held, redrawn at every episode start; 1 draws a new uniform action every step, as SB3 and Dreamer do. A
@@ -435,6 +455,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         lagrangian_learning_rate: float = 0.01,
         lagrangian_cost_source: str = "imagined",
         max_lagrange_multiplier: float | None = None,
+        lagrange_multiplier_update: str = "gradient",
+        pid_gains: tuple[float, float, float] | list[float] = (0.1, 0.01, 0.01),
+        pid_smoothing: float = 0.95,
         exploration_noise: float = 0.1,
         seed_action_hold: int = 1,
         actor_learning_rate: float = 8e-5,
@@ -473,6 +496,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
             barrier_scale=barrier_scale,
             barrier_next_state=barrier_next_state,
             lagrangian_cost_source=lagrangian_cost_source,
+            lagrange_multiplier_update=lagrange_multiplier_update,
+            pid_gains=pid_gains,
             sequence_length=sequence_length,
             imagination_horizon=imagination_horizon,
             batch_size=batch_size,
@@ -495,6 +520,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 "cost_limit": cost_limit,
                 "lagrangian_learning_rate": lagrangian_learning_rate,
                 "max_lagrange_multiplier": max_lagrange_multiplier,
+                "pid_smoothing": pid_smoothing,
                 "actor_learning_rate": actor_learning_rate,
                 "critic_learning_rate": critic_learning_rate,
                 "entropy_coef": entropy_coef,
@@ -549,6 +575,11 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         self.lagrangian_learning_rate = lagrangian_learning_rate
         self.lagrangian_cost_source = lagrangian_cost_source
         self.max_lagrange_multiplier = max_lagrange_multiplier
+        self.lagrange_multiplier_update = lagrange_multiplier_update
+        self.pid_gains = tuple(float(gain) for gain in pid_gains)
+        self.pid_smoothing = pid_smoothing
+        # The PID rule's integral and moving averages (``lagrange_multiplier_update="pid"``), saved with the model.
+        self._pid_state = PIDLagrangeState()
         # ``lagrangian_cost_source="real"``: the tracker's (cost, steps) at the last update, and the rate since then.
         self._real_cost_mark = (0.0, 0)
         self._real_cost_rate: float | None = None
@@ -596,6 +627,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         barrier_scale: str,
         barrier_next_state: str,
         lagrangian_cost_source: str,
+        lagrange_multiplier_update: str,
+        pid_gains: Iterable[float],
         sequence_length: int,
         imagination_horizon: int,
         batch_size: int,
@@ -617,6 +650,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 "barrier_scale": barrier_scale,
                 "barrier_next_state": barrier_next_state,
                 "lagrangian_cost_source": lagrangian_cost_source,
+                "lagrange_multiplier_update": lagrange_multiplier_update,
                 "precision": precision,
             }
         )
@@ -628,6 +662,9 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         coefs = list(barrier_coefs)
         if len(coefs) != 3 or any(not np.isfinite(coef) or coef < 0 for coef in coefs):
             raise ValueError(f"barrier_coefs must be three finite non-negative weights (safe, decrease, unsafe), got {coefs}.")
+        gains = list(pid_gains)
+        if len(gains) != 3 or any(not np.isfinite(gain) or gain < 0 for gain in gains):
+            raise ValueError(f"pid_gains must be three finite non-negative numbers (K_P, K_I, K_D), got {gains}.")
         for name, value in (
             ("sequence_length", sequence_length),
             ("batch_size", batch_size),
@@ -1156,18 +1193,33 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 if cost_rate is not None:
                     metrics["real_cost_rate"] = th.tensor(cost_rate)
             if cost_rate is not None:
-                multiplier = lagrange_update(
-                    float(policy.lagrange_multiplier),
-                    cost_value=cost_rate / (1.0 - self.gamma),
-                    budget=self._cost_budget,
-                    learning_rate=self.lagrangian_learning_rate,
-                )
+                multiplier = self._next_lagrange_multiplier(cost_rate / (1.0 - self.gamma))
                 if self.max_lagrange_multiplier is not None:
                     multiplier = min(multiplier, float(self.max_lagrange_multiplier))
                 policy.lagrange_multiplier.fill_(multiplier)
             metrics["lagrange_multiplier"] = policy.lagrange_multiplier.detach().clone()
         metrics["imagined_reward"] = losses.returns[0].mean().detach()
         return metrics
+
+    def _next_lagrange_multiplier(self, cost_value: float) -> float:
+        """The multiplier after one update that read ``cost_value`` (``lagrange_multiplier_update``), before the bound."""
+        if self.lagrange_multiplier_update == "gradient":
+            return lagrange_update(
+                float(self.policy.lagrange_multiplier),
+                cost_value=cost_value,
+                budget=self._cost_budget,
+                learning_rate=self.lagrangian_learning_rate,
+            )
+        # A loaded model's state comes back from its JSON as a list.
+        gains = (self.pid_gains[0], self.pid_gains[1], self.pid_gains[2])
+        multiplier, self._pid_state = pid_lagrange_update(
+            PIDLagrangeState(*self._pid_state),
+            cost_value,
+            cost_limit=self._cost_budget,
+            gains=gains,
+            smoothing=self.pid_smoothing,
+        )
+        return multiplier
 
     def _unsafe_step_cost(self, costs: th.Tensor) -> float:
         """Mean real cost of the unsafe steps in a batch (1 where it holds none), for the BCE predictor.

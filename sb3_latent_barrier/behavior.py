@@ -216,6 +216,56 @@ def lagrange_update(multiplier: float, cost_value: float, budget: float, learnin
     return max(0.0, multiplier + learning_rate * (cost_value - budget))
 
 
+#: The rules that move a Lagrange multiplier (the agent's and the baselines').
+MULTIPLIER_UPDATES = ("gradient", "pid")
+
+
+class PIDLagrangeState(NamedTuple):
+    """
+    What the PID Lagrangian carries between updates.
+
+    :param integral: ``I``, the clipped running sum of ``J_C - d``
+    :param smoothed_delta: moving average of ``J_C - d`` (the proportional term's input), None before the first update
+    :param smoothed_cost: moving average of ``J_C`` (the derivative term's input), None before the first update
+    """
+
+    integral: float = 0.0
+    smoothed_delta: float | None = None
+    smoothed_cost: float | None = None
+
+
+def pid_lagrange_update(
+    state: PIDLagrangeState,
+    episode_cost: float,
+    *,
+    cost_limit: float,
+    gains: tuple[float, float, float],
+    smoothing: float = 0.0,
+) -> tuple[float, PIDLagrangeState]:
+    """
+    One step of the PID Lagrangian (Stooke et al. 2020, Algorithm 2, with EMA-smoothed P and D inputs).
+
+    :param state: the controller's state after the previous update
+    :param episode_cost: ``J_C``, the cost measured since the previous update (the baselines: the mean episode cost;
+        the agent: its per-step cost rate over ``1 - gamma``)
+    :param cost_limit: ``d``, on the scale of ``episode_cost``
+    :param gains: ``(K_P, K_I, K_D)``, all >= 0
+    :param smoothing: EMA weight of the past in the P and D inputs, in ``[0, 1)`` (0: no smoothing)
+    :return: the new multiplier ``lambda >= 0`` and the new state
+    """
+    proportional_gain, integral_gain, derivative_gain = gains
+    delta = episode_cost - cost_limit
+    integral = max(0.0, state.integral + delta)
+    if state.smoothed_delta is None or state.smoothed_cost is None:
+        smoothed_delta, smoothed_cost, derivative = delta, episode_cost, 0.0
+    else:
+        smoothed_delta = smoothing * state.smoothed_delta + (1.0 - smoothing) * delta
+        smoothed_cost = smoothing * state.smoothed_cost + (1.0 - smoothing) * episode_cost
+        derivative = max(0.0, smoothed_cost - state.smoothed_cost)
+    multiplier = max(0.0, proportional_gain * smoothed_delta + integral_gain * integral + derivative_gain * derivative)
+    return multiplier, PIDLagrangeState(integral=integral, smoothed_delta=smoothed_delta, smoothed_cost=smoothed_cost)
+
+
 def discounted_cost_budget(cost_limit: float, episode_length: int, gamma: float) -> float:
     """The per-episode limit ``d`` as a bound on the discounted cost value: ``(d / T) / (1 - gamma)``."""
     return cost_limit / episode_length / (1.0 - gamma)

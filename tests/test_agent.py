@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from sb3_latent_barrier import LatentBarrierAgent, SafetyEvalCallback, evaluate_safe_policy
 import sb3_latent_barrier.agent as agent_module
 from sb3_latent_barrier.barrier import barrier_loss
+from sb3_latent_barrier.behavior import PIDLagrangeState, pid_lagrange_update
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 TINY_NET = dict(cnn_depth=4, deter_size=16, stoch_size=4, hidden_size=16)
@@ -683,6 +684,64 @@ def test_max_lagrange_multiplier_bounds_the_multiplier(safety_mode, tmp_path):
     bounded.save(tmp_path / "agent")
     loaded = LatentBarrierAgent.load(tmp_path / "agent", env=AlwaysUnsafeDotEnv(cost=2.0))
     assert loaded.max_lagrange_multiplier == 0.5
+
+
+@pytest.mark.parametrize("safety_mode", ["barrier", "lagrangian"])
+def test_pid_rule_moves_the_multiplier_and_a_saved_model_carries_its_state(safety_mode, tmp_path):
+    scale = {"barrier_scale": "cost"} if safety_mode == "barrier" else {}
+    kwargs = dict(safety_mode=safety_mode, lagrangian_cost_source="real", seed=0, **scale, **TINY)
+
+    def update(model, rate):
+        model._real_cost_rate = rate
+        model.train_step(model.replay_buffer.sample(model.batch_size))
+        return float(model.policy.lagrange_multiplier)
+
+    # Integral only, unsmoothed: the PID rule is the projected ascent with K_I as its step size.
+    gradient = LatentBarrierAgent("MlpPolicy", AlwaysUnsafeDotEnv(cost=2.0), lagrangian_learning_rate=0.01, **kwargs)
+    integral = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(cost=2.0), lagrange_multiplier_update="pid", pid_gains=(0.0, 0.01, 0.0),
+        pid_smoothing=0.0, **kwargs,
+    )  # fmt: skip
+    for model in (gradient, integral):
+        model.learn(60)
+    for rate in (0.5, 0.5, 0.0, 0.0):
+        assert update(integral, rate) == pytest.approx(update(gradient, rate), rel=1e-5)
+    assert float(integral.policy.lagrange_multiplier) > 0.0
+    # Proportional only: the multiplier follows the cost above the budget and drops to 0 as soon as it falls under,
+    # where the ascent keeps what the burst put on.
+    budget = integral._cost_budget
+    proportional = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(cost=2.0), lagrange_multiplier_update="pid", pid_gains=(0.5, 0.0, 0.0),
+        pid_smoothing=0.0, **kwargs,
+    )  # fmt: skip
+    proportional.learn(60)
+    assert update(proportional, 0.5) == pytest.approx(0.5 * (0.5 / (1.0 - proportional.gamma) - budget), rel=1e-5)
+    assert update(proportional, 0.0) == 0.0
+    assert update(gradient, 0.5) > 0.0 and update(gradient, 0.0) > 0.0
+    # All three terms, smoothed, under a bound: the state carries over updates and through save and load.
+    pid = LatentBarrierAgent(
+        "MlpPolicy", AlwaysUnsafeDotEnv(cost=2.0), lagrange_multiplier_update="pid", pid_gains=(0.2, 0.01, 0.3),
+        pid_smoothing=0.5, max_lagrange_multiplier=20.0, **kwargs,
+    )  # fmt: skip
+    pid.learn(60)
+    pid._pid_state = PIDLagrangeState()  # the updates of learn() read a cost rate of 2 per step
+    state, unbounded = PIDLagrangeState(), []
+    for rate in (0.1, 0.4, 1.0):
+        value, state = pid_lagrange_update(
+            state, rate / (1.0 - pid.gamma), cost_limit=budget, gains=(0.2, 0.01, 0.3), smoothing=0.5
+        )
+        unbounded.append(value)
+    assert unbounded[1] < 20.0 < unbounded[2]  # the third rate's terms take it past the bound
+    assert update(pid, 0.1) == pytest.approx(unbounded[0], rel=1e-5)
+    pid.save(tmp_path / "agent")
+    loaded = LatentBarrierAgent.load(tmp_path / "agent", env=AlwaysUnsafeDotEnv(cost=2.0))
+    assert loaded.lagrange_multiplier_update == "pid" and tuple(loaded.pid_gains) == (0.2, 0.01, 0.3)
+    assert tuple(loaded._pid_state) == pytest.approx(tuple(pid._pid_state), rel=1e-6)
+    loaded.replay_buffer = pid.replay_buffer
+    # The second value reads the first update's moving averages: a fresh controller would give 0.2 x 37.5 + 0.01 x 37.5.
+    assert update(loaded, 0.4) == pytest.approx(update(pid, 0.4), rel=1e-6) == pytest.approx(unbounded[1], rel=1e-5)
+    assert unbounded[1] != pytest.approx(0.21 * (0.4 / (1.0 - pid.gamma) - budget))
+    assert update(loaded, 1.0) == update(pid, 1.0) == 20.0
 
 
 def test_real_cost_rate_covers_the_steps_since_the_previous_update(tmp_path):

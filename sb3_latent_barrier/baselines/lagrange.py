@@ -18,60 +18,10 @@ Two update rules:
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch as th
 
 from sb3_latent_barrier.baselines.buffers import AdvantageStatistics
-from sb3_latent_barrier.behavior import lagrange_update
-
-#: The update rules of :class:`LagrangeMultiplier`.
-MULTIPLIER_UPDATES = ("gradient", "pid")
-
-
-class PIDLagrangeState(NamedTuple):
-    """
-    What the PID Lagrangian carries between updates.
-
-    :param integral: ``I``, the clipped running sum of ``J_C - d``
-    :param smoothed_delta: moving average of ``J_C - d`` (the proportional term's input), None before the first update
-    :param smoothed_cost: moving average of ``J_C`` (the derivative term's input), None before the first update
-    """
-
-    integral: float = 0.0
-    smoothed_delta: float | None = None
-    smoothed_cost: float | None = None
-
-
-def pid_lagrange_update(
-    state: PIDLagrangeState,
-    episode_cost: float,
-    *,
-    cost_limit: float,
-    gains: tuple[float, float, float],
-    smoothing: float = 0.0,
-) -> tuple[float, PIDLagrangeState]:
-    """
-    One step of the PID Lagrangian (Stooke et al. 2020, Algorithm 2, with EMA-smoothed P and D inputs).
-
-    :param state: the controller's state after the previous update
-    :param episode_cost: ``J_C``, the mean episode cost measured since the previous update
-    :param cost_limit: ``d``
-    :param gains: ``(K_P, K_I, K_D)``, all >= 0
-    :param smoothing: EMA weight of the past in the P and D inputs, in ``[0, 1)`` (0: no smoothing)
-    :return: the new multiplier ``lambda >= 0`` and the new state
-    """
-    proportional_gain, integral_gain, derivative_gain = gains
-    delta = episode_cost - cost_limit
-    integral = max(0.0, state.integral + delta)
-    if state.smoothed_delta is None or state.smoothed_cost is None:
-        smoothed_delta, smoothed_cost, derivative = delta, episode_cost, 0.0
-    else:
-        smoothed_delta = smoothing * state.smoothed_delta + (1.0 - smoothing) * delta
-        smoothed_cost = smoothing * state.smoothed_cost + (1.0 - smoothing) * episode_cost
-        derivative = max(0.0, smoothed_cost - state.smoothed_cost)
-    multiplier = max(0.0, proportional_gain * smoothed_delta + integral_gain * integral + derivative_gain * derivative)
-    return multiplier, PIDLagrangeState(integral=integral, smoothed_delta=smoothed_delta, smoothed_cost=smoothed_cost)
+from sb3_latent_barrier.behavior import MULTIPLIER_UPDATES, PIDLagrangeState, lagrange_update, pid_lagrange_update
 
 
 def check_multiplier_arguments(
