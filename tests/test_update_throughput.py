@@ -240,20 +240,21 @@ needs_cxx = pytest.mark.skipif(
 
 @needs_cxx
 def test_compile_speed_benchmark_writes_its_json(tmp_path):
-    """benchmarks/compile_speed.py on a tiny agent, one group (schema and arithmetic, not speed)."""
+    """benchmarks/compile_speed.py on a tiny agent, its one-function group (schema and arithmetic, not speed; the
+    other groups compile what ``torch_compile=True`` does, which the next test compiles)."""
     sys.path.insert(0, str(BENCHMARK.parent))
     import compile_speed
 
     out = tmp_path / "compile_speed.json"
     threads = th.get_num_threads()
     try:
-        results = compile_speed.main(["--tiny", "--groups", "heads", "--repeats", "2", "--json", str(out)])
+        results = compile_speed.main(["--tiny", "--groups", "actor_sample", "--repeats", "2", "--json", str(out)])
     finally:
         th.set_num_threads(threads)
     assert json.loads(out.read_text()) == json.loads(json.dumps(results))
-    assert list(results["groups"]) == ["heads"]
-    entry = results["groups"]["heads"]
-    assert entry["functions"] == ["Sequential.forward"] * 3 + ["Critic.forward"] * 4 + ["BarrierNetwork.forward"]
+    assert list(results["groups"]) == ["actor_sample"]
+    entry = results["groups"]["actor_sample"]
+    assert entry["functions"] == ["Actor.sample"]
     medians = {variant: statistics.median(values) for variant, values in entry["s_per_update_all"].items()}
     assert all(len(values) == 2 for values in entry["s_per_update_all"].values())
     assert medians == entry["s_per_update"]
@@ -263,6 +264,24 @@ def test_compile_speed_benchmark_writes_its_json(tmp_path):
         assert math.isclose(entry["updates_to_repay"], entry["compile_s"] / saving)
     else:
         assert entry["updates_to_repay"] is None
+
+
+def test_compile_speed_groups_partition_what_torch_compile_compiles():
+    sys.path.insert(0, str(BENCHMARK.parent))
+    import compile_speed
+
+    model = LatentBarrierAgent("CnnPolicy", DotEnv(), seed=0, **TINY)
+    names = {group: compile_speed.group_targets(model, group) for group in compile_speed.GROUPS}
+    keys = {group: [(id(owner), name) for owner, name in targets] for group, targets in names.items()}
+    parts = keys["rssm_step"] + keys["heads"] + keys["conv"]
+    assert sorted(parts) == sorted(keys["torch_compile"])
+    assert len(set(parts)) == len(parts) == len(model.policy.compile_targets())
+    heads = [f"{type(owner).__name__}.{name}" for owner, name in names["heads"]]
+    assert heads == ["Sequential.forward"] * 3 + ["Critic.forward"] * 4 + ["BarrierNetwork.forward"]
+    assert [name for _, name in names["rssm_step"]] == ["recurrent", "prior", "posterior"]
+    assert names["actor_sample"] == [(model.policy.actor, "sample")]
+    with pytest.raises(ValueError, match="Unknown group 'all': use one of rssm_step"):
+        compile_speed.group_targets(model, "all")
 
 
 @needs_cxx
