@@ -13,7 +13,8 @@ Two update rules:
   (``K_I = lr``); the proportional and derivative terms damp the oscillation of the plain rule.
   As in their section 5 (and OmniSafe), the proportional and derivative terms read exponential
   moving averages of the cost (``pid_smoothing``); the derivative is taken between consecutive
-  updates (no extra delay).
+  updates (no extra delay). The rule is :func:`sb3_latent_barrier.behavior.pid_lagrange_update`, which the
+  agent's ``lagrange_multiplier_update="pid"`` also uses.
 """
 
 from __future__ import annotations
