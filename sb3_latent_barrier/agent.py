@@ -346,7 +346,8 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
         ``Delta = J_c - d'`` (``J_c`` and ``d'`` as for ``lagrangian_learning_rate``) and the integral
         ``I <- max(0, I + Delta)`` (:func:`~sb3_latent_barrier.behavior.pid_lagrange_update`). The ascent is its
         integral-only case (``K_I = lagrangian_learning_rate``); the integral is what keeps the multiplier up after a
-        burst of cost, and the proportional term presses only while the cost is above the budget
+        burst of cost, and the proportional term presses only while the cost is above the budget.
+        ``max_lagrange_multiplier`` bounds the multiplier, not the integral, as in the baselines
     :param pid_gains: ``(K_P, K_I, K_D)`` of the PID rule (the baselines' defaults, OmniSafe's: 0.1, 0.01, 0.01). Its
         ``J_c`` is a cost value over ``1 / (1 - gamma)`` steps, about a tenth of a 1000-step episode's cost at
         ``gamma`` 0.99, so the same gains press about a tenth as hard as on the baselines' episode costs
