@@ -47,14 +47,14 @@ from stable_baselines3.common.env_util import is_wrapped
 from sb3_latent_barrier.barrier import BARRIER_NEXT_STATES, LABEL_COUNT_KEYS, barrier_loss, label_counts, label_scores
 from sb3_latent_barrier.behavior import (
     BARRIER_SCALES,
+    MULTIPLIER_UPDATES,
     SAFETY_MODES,
+    PIDLagrangeState,
     actor_loss,
     critic_loss,
     discounted_cost_budget,
     frozen,
     imagine,
-    MULTIPLIER_UPDATES,
-    PIDLagrangeState,
     lagrange_update,
     lambda_return,
     pid_lagrange_update,
@@ -1211,7 +1211,7 @@ class LatentBarrierAgent(OffPolicyAlgorithm):
                 budget=self._cost_budget,
                 learning_rate=self.lagrangian_learning_rate,
             )
-        # A loaded model's state comes back from its JSON as a list.
+        # A loaded model's gains and state come back from its JSON as lists.
         gains = (self.pid_gains[0], self.pid_gains[1], self.pid_gains[2])
         multiplier, self._pid_state = pid_lagrange_update(
             PIDLagrangeState(*self._pid_state),
