@@ -241,7 +241,7 @@ needs_cxx = pytest.mark.skipif(
 @needs_cxx
 def test_compile_speed_benchmark_writes_its_json(tmp_path):
     """benchmarks/compile_speed.py on a tiny agent, its one-function group (schema and arithmetic, not speed; the
-    other groups compile what ``torch_compile=True`` does, which the next test compiles)."""
+    other groups split what ``torch_compile=True`` compiles, which the test after the next one compiles)."""
     sys.path.insert(0, str(BENCHMARK.parent))
     import compile_speed
 
