@@ -627,6 +627,9 @@ NONE_MODE_UNREAD = frozenset(
         "lagrangian_learning_rate",
         "lagrangian_cost_source",
         "max_lagrange_multiplier",
+        "lagrange_multiplier_update",
+        "pid_gains",
+        "pid_smoothing",
     }
 )
 

@@ -130,6 +130,9 @@ def test_barrier_runs_are_compared_with_the_none_runs_of_their_own_settings():
             cost_limit=5.0,
             lagrangian_cost_source="real",
             max_lagrange_multiplier=5.0,
+            lagrange_multiplier_update="pid",
+            pid_gains=[0.5, 0.001, 0.0],
+            pid_smoothing=0.95,
         ),
         latent("barrier", 0.03, 0.9, "barrier-beta10-hold10", barrier_coefs=[10.0] * 3, seed_action_hold=10),
         latent("barrier", 0.01, 0.9, "barrier-bs32", batch_size=32),  # no none runs with batch 32
