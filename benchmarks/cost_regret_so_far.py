@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +52,28 @@ def regret_so_far(run_dir: Path, step: int) -> dict[str, Any] | None:
     }
 
 
+def run_folders(runs_dir: Path, task: str, labels: Sequence[str]) -> Iterator[tuple[str, Path, dict[str, Any]]]:
+    """
+    :param runs_dir: the suite's runs folder
+    :param task: task name
+    :param labels: run labels (the folders under ``<runs_dir>/<task>``); empty: all of them
+    :return: ``(label, run folder, spec from its run.json)`` for every run folder of those labels, in label and
+        folder order
+    :raises ValueError: when the task or a label has no run folders
+    """
+    task_dir = runs_dir / task
+    if not task_dir.is_dir():
+        raise ValueError(f"{task_dir} does not exist: give a --task with logged runs under --runs-dir.")
+    chosen = list(labels) or sorted(path.name for path in task_dir.iterdir() if path.is_dir())
+    for label in chosen:
+        run_dirs = sorted((task_dir / label).glob("seed*-*steps"))
+        if not run_dirs:
+            known = ", ".join(sorted(path.name for path in task_dir.iterdir() if path.is_dir()))
+            raise ValueError(f"{task_dir / label} holds no runs: give one of the labels logged for {task}: {known}.")
+        for run_dir in run_dirs:
+            yield label, run_dir, json.loads((run_dir / "run.json").read_text())["spec"]
+
+
 def read_runs(runs_dir: Path, task: str, labels: Sequence[str], steps: Sequence[int]) -> list[dict[str, Any]]:
     """
     :param runs_dir: the suite's runs folder
@@ -62,27 +84,16 @@ def read_runs(runs_dir: Path, task: str, labels: Sequence[str], steps: Sequence[
         None), sorted by label, budget and seed
     :raises ValueError: when the task or a label has no run folders
     """
-    task_dir = runs_dir / task
-    if not task_dir.is_dir():
-        raise ValueError(f"{task_dir} does not exist: give a --task with logged runs under --runs-dir.")
-    chosen = list(labels) or sorted(path.name for path in task_dir.iterdir() if path.is_dir())
-    records = []
-    for label in chosen:
-        run_dirs = sorted((task_dir / label).glob("seed*-*steps"))
-        if not run_dirs:
-            known = ", ".join(sorted(path.name for path in task_dir.iterdir() if path.is_dir()))
-            raise ValueError(f"{task_dir / label} holds no runs: give one of the labels logged for {task}: {known}.")
-        for run_dir in run_dirs:
-            spec = json.loads((run_dir / "run.json").read_text())["spec"]
-            records.append(
-                {
-                    "label": label,
-                    "seed": int(spec["seed"]),
-                    "budget": int(spec["budget"]),
-                    "finished": (run_dir / "done.json").exists(),
-                    "at": {str(step): regret_so_far(run_dir, step) for step in steps},
-                }
-            )
+    records = [
+        {
+            "label": label,
+            "seed": int(spec["seed"]),
+            "budget": int(spec["budget"]),
+            "finished": (run_dir / "done.json").exists(),
+            "at": {str(step): regret_so_far(run_dir, step) for step in steps},
+        }
+        for label, run_dir, spec in run_folders(runs_dir, task, labels)
+    ]
     return sorted(records, key=lambda record: (record["label"], record["budget"], record["seed"]))
 
 
