@@ -57,21 +57,26 @@ def run_folders(runs_dir: Path, task: str, labels: Sequence[str]) -> Iterator[tu
     :param runs_dir: the suite's runs folder
     :param task: task name
     :param labels: run labels (the folders under ``<runs_dir>/<task>``); empty: all of them
-    :return: ``(label, run folder, spec from its run.json)`` for every run folder of those labels, in label and
-        folder order
-    :raises ValueError: when the task or a label has no run folders
+    :return: ``(label, run folder, spec from its run.json)`` for every run folder of those labels that has its
+        ``run.json``, in label and folder order
+    :raises ValueError: when the task has no run labels, or a label has no run folders
     """
     task_dir = runs_dir / task
     if not task_dir.is_dir():
         raise ValueError(f"{task_dir} does not exist: give a --task with logged runs under --runs-dir.")
-    chosen = list(labels) or sorted(path.name for path in task_dir.iterdir() if path.is_dir())
-    for label in chosen:
+    known = sorted(path.name for path in task_dir.iterdir() if path.is_dir())
+    if not known:
+        raise ValueError(f"{task_dir} holds no run labels: run the suite on {task} first, or give another --task.")
+    for label in list(labels) or known:
         run_dirs = sorted((task_dir / label).glob("seed*-*steps"))
         if not run_dirs:
-            known = ", ".join(sorted(path.name for path in task_dir.iterdir() if path.is_dir()))
-            raise ValueError(f"{task_dir / label} holds no runs: give one of the labels logged for {task}: {known}.")
+            raise ValueError(
+                f"{task_dir / label} holds no runs: give one of the labels logged for {task}: {', '.join(known)}."
+            )
         for run_dir in run_dirs:
-            yield label, run_dir, json.loads((run_dir / "run.json").read_text())["spec"]
+            # A run that is starting has its folder before its run.json: it has logged nothing yet.
+            if (run_dir / "run.json").exists():
+                yield label, run_dir, json.loads((run_dir / "run.json").read_text())["spec"]
 
 
 def read_runs(runs_dir: Path, task: str, labels: Sequence[str], steps: Sequence[int]) -> list[dict[str, Any]]:

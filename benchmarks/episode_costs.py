@@ -7,15 +7,17 @@ paid in the few training episodes whose cost reached a threshold, read from the 
         --labels latent_barrier-none@pixels-small [--json OUT]
 
 An episode's cost is the sum of the per-step cost over its simulator steps, as the suite logs it (an episode of 500
-agent steps at action repeat 2 can pay up to 1000). A run's Cost Regret here is its training cost over the env steps
-its training log reaches (the budget, for a finished run whose last episode ends there); "without them" removes the
-large episodes' cost from the numerator and keeps the denominator: the Cost Regret the run would have had, had those
-episodes paid nothing.
+agent steps at action repeat 2 can pay up to 1000). A finished run's Cost Regret here is its ``done.json``'s, as in
+``<Task>.json``: all its training cost over its env steps; an unfinished run's is the training cost up to the end of
+its last logged episode over those env steps. "Without them" removes the large episodes' cost from the numerator and
+keeps the denominator: the Cost Regret the run would have had, had those episodes paid nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import statistics
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,23 +27,35 @@ from cost_regret_so_far import run_folders
 from safety_suite import RUNS, TRAINING_COLUMNS, read_csv, write_json_atomically
 
 
+def check_threshold(threshold: float) -> None:
+    """
+    :param threshold: an episode cost
+    :raises ValueError: when it is not a positive number
+    """
+    if not threshold > 0 or math.isinf(threshold):
+        raise ValueError(f"--threshold {threshold}: give a finite episode cost above 0.")
+
+
 def large_episodes(run_dir: Path, threshold: float) -> dict[str, Any] | None:
     """
     :param run_dir: a suite run's folder
     :param threshold: an episode whose cost is at least this is large
-    :return: ``env_steps`` (where the last logged episode ended), ``training_episodes``, ``total_cost``,
+    :return: ``env_steps`` and ``total_cost`` (a finished run's ``done.json``'s; otherwise where its last logged
+        episode ended and the training cost up to there), ``training_episodes`` (logged),
         ``cost_regret``, ``large_episodes`` (``[timestep, cost]`` of each large one, in step order), ``large_cost``
         (their sum), ``large_share`` (of ``total_cost``; 0 without cost), ``largest_episode_cost`` and
         ``cost_regret_without_large``; None when the run has logged no training episode
     :raises ValueError: when ``threshold`` is not positive
     """
-    if threshold <= 0:
-        raise ValueError(f"--threshold {threshold}: give an episode cost above 0.")
+    check_threshold(threshold)
     episodes = read_csv(run_dir / "training_episodes.csv", TRAINING_COLUMNS)
     if not episodes:
         return None
-    env_steps = int(episodes[-1]["timestep"])
-    total_cost = float(episodes[-1]["total_cost"])
+    if (run_dir / "done.json").exists():
+        done = json.loads((run_dir / "done.json").read_text())
+        env_steps, total_cost = int(done["env_steps"]), float(done["total_cost"])
+    else:
+        env_steps, total_cost = int(episodes[-1]["timestep"]), float(episodes[-1]["total_cost"])
     large = [[int(row["timestep"]), float(row["cost"])] for row in episodes if float(row["cost"]) >= threshold]
     large_cost = sum(cost for _, cost in large)
     return {
@@ -69,6 +83,7 @@ def read_runs(runs_dir: Path, task: str, labels: Sequence[str], budget: int | No
     :raises ValueError: when the task or a label has no run folders, no run has the budget, or the threshold is not
         positive
     """
+    check_threshold(threshold)
     records = []
     budgets = set()
     for label, run_dir, spec in run_folders(runs_dir, task, labels):
@@ -87,7 +102,7 @@ def read_runs(runs_dir: Path, task: str, labels: Sequence[str], budget: int | No
                 }
             )
     if budget is not None and budget not in budgets:
-        logged = ", ".join(str(value) for value in sorted(budgets))
+        logged = ", ".join(str(value) for value in sorted(budgets)) or "none yet"
         raise ValueError(f"--budget {budget}: no runs of that budget; give one of the budgets logged: {logged}.")
     return sorted(records, key=lambda record: (record["label"], record["budget"], record["seed"]))
 
@@ -137,8 +152,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--runs-dir", type=Path, default=RUNS, help="the suite's runs folder")
     parser.add_argument("--json", type=Path, default=None, help="also write the readings here")
     options = parser.parse_args(argv)
-    if options.threshold <= 0:
-        parser.error(f"--threshold {options.threshold}: give an episode cost above 0.")
     try:
         records = read_runs(options.runs_dir, options.task, options.labels, options.budget, options.threshold)
     except ValueError as error:

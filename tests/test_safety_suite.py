@@ -270,6 +270,7 @@ def write_run(
     safety_mode: str | None = None,
     obs_type: str = "state",
     env_steps: int = 1000,
+    budget: int = 1000,
     finished: bool = True,
     preset: str | None = None,
     tag: str | None = None,
@@ -283,7 +284,7 @@ def write_run(
         safety_mode=safety_mode,
         obs_type=obs_type,
         seed=seed,
-        budget=1000,
+        budget=budget,
         preset=preset,
         env_kwargs=env_kwargs or {},
         tag=tag,
@@ -649,56 +650,73 @@ def test_cost_regret_so_far_reads_runs_at_equal_steps(tmp_path: Path, capsys: py
     assert "--steps 0: give env steps above 0." in capsys.readouterr().err
 
 
-def write_training_episodes(run_dir: Path, costs: list[float], episode_steps: int = 250) -> None:
-    """Overwrite the run's training log with one episode of ``episode_steps`` env steps per cost."""
+def write_training_episodes(run_dir: Path, costs: list[float], open_cost: float = 0.0) -> None:
+    """
+    Overwrite the run's training log with one episode of 250 env steps per cost, each row's running total counting
+    ``open_cost`` more (the cost so far of an episode still open in another env).
+    """
     with open(run_dir / "training_episodes.csv", "w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=safety_suite.TRAINING_COLUMNS)
         writer.writeheader()
         for index, cost in enumerate(costs):
             writer.writerow(
-                {"timestep": (index + 1) * episode_steps, "env_index": 0, "reward": 0.5, "cost": cost,
-                 "agent_steps": episode_steps // 2, "total_cost": sum(costs[: index + 1])}
+                {"timestep": (index + 1) * 250, "env_index": 0, "reward": 0.5, "cost": cost, "agent_steps": 250,
+                 "total_cost": sum(costs[: index + 1]) + open_cost}
             )  # fmt: skip
 
 
 def test_episode_costs_finds_the_large_episodes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     evaluations = [(0, [0.0, 0.0], [0.0, 0.0]), (1000, [1.0, 1.0], [0.0, 0.0])]
-    heavy = write_run(tmp_path, "ppo", 0, evaluations, 0.0)
+    # Finished: its done.json counts 10 cost of an episode the log never closed.
+    heavy = write_run(tmp_path, "ppo", 0, evaluations, total_cost=470.0)
     write_training_episodes(heavy, [10.0, 250.0, 0.0, 200.0])  # the last is exactly at the threshold
     light = write_run(tmp_path, "ppo", 1, evaluations[:1], 0.0, finished=False)
-    write_training_episodes(light, [5.0, 3.0])
+    write_training_episodes(light, [5.0, 3.0], open_cost=2.0)  # unfinished: its log's running total counts
+    longer = write_run(tmp_path, "ppo", 2, evaluations, total_cost=300.0, env_steps=2000, budget=2000)
+    write_training_episodes(longer, [300.0])
     write_run(tmp_path, "cpo", 0, evaluations, 0.0)
     write_training_episodes(tmp_path / "PointGoal1" / "cpo@state" / "seed0-1000steps", [0.0])
+    (tmp_path / "PointGoal1" / "cpo@state" / "seed1-1000steps").mkdir()  # starting: no run.json yet
 
     reading = episode_costs.large_episodes(heavy, 200.0)
     assert reading == {
-        "env_steps": 1000, "training_episodes": 4, "total_cost": 460.0, "cost_regret": 0.46,
-        "large_episodes": [[500, 250.0], [1000, 200.0]], "large_cost": 450.0, "large_share": 450.0 / 460.0,
-        "largest_episode_cost": 250.0, "cost_regret_without_large": 0.01,
+        "env_steps": 1000, "training_episodes": 4, "total_cost": 470.0, "cost_regret": 0.47,
+        "large_episodes": [[500, 250.0], [1000, 200.0]], "large_cost": 450.0, "large_share": 450.0 / 470.0,
+        "largest_episode_cost": 250.0, "cost_regret_without_large": 0.02,
     }  # fmt: skip
     assert episode_costs.large_episodes(heavy, 251.0)["large_episodes"] == []  # type: ignore[index]
+    light_reading = episode_costs.large_episodes(light, 200.0)
+    assert light_reading is not None and (light_reading["env_steps"], light_reading["total_cost"]) == (500, 10.0)
     cpo = episode_costs.read_runs(tmp_path, "PointGoal1", ["cpo@state"], None, 200.0)
-    assert [(run["large_share"], run["cost_regret"]) for run in cpo] == [(0.0, 0.0)]  # no cost: no share
+    assert [(run["seed"], run["large_share"], run["cost_regret"]) for run in cpo] == [(0, 0.0, 0.0)]  # no cost: no share
     write_training_episodes(tmp_path / "PointGoal1" / "cpo@state" / "seed0-1000steps", [])
     assert episode_costs.read_runs(tmp_path, "PointGoal1", ["cpo@state"], None, 200.0) == []  # nothing logged yet
+    every_budget = episode_costs.read_runs(tmp_path, "PointGoal1", ["ppo@state"], None, 200.0)
+    assert [(run["seed"], run["budget"]) for run in every_budget] == [(0, 1000), (1, 1000), (2, 2000)]
 
     episode_costs.main(
         ["--runs-dir", str(tmp_path), "--labels", "ppo@state", "--budget", "1000", "--json", str(tmp_path / "large.json")]
     )
     printed = capsys.readouterr().out
-    assert "| ppo@state, 1000 steps | 0, 1* | 0.4600, 0.0160 (mean 0.2380) | 4, 2 | 2, 0 |" in printed
-    assert "| 0.98, 0.00 (mean 0.49) | 250, 5 | 0.0100, 0.0160 (mean 0.0130) |" in printed
+    assert "| ppo@state, 1000 steps | 0, 1* | 0.4700, 0.0200 (mean 0.2450) | 4, 2 | 2, 0 |" in printed
+    assert "| 0.96, 0.00 (mean 0.48) | 250, 5 | 0.0200, 0.0200 (mean 0.0200) |" in printed
+    assert "2000 steps" not in printed
     written = json.loads((tmp_path / "large.json").read_text())
     assert (written["budget"], written["threshold"]) == (1000, 200.0)
     assert [(run["seed"], run["finished"], run["env_steps"]) for run in written["runs"]] == [(0, True, 1000), (1, False, 500)]
     for arguments, message in (
-        (["--threshold", "0"], "--threshold 0.0: give an episode cost above 0."),
-        (["--budget", "5"], "--budget 5: no runs of that budget; give one of the budgets logged: 1000."),
+        (["--threshold", "0"], "--threshold 0.0: give a finite episode cost above 0."),
+        (["--threshold", "nan"], "--threshold nan: give a finite episode cost above 0."),
+        (["--budget", "5"], "--budget 5: no runs of that budget; give one of the budgets logged: 1000, 2000."),
         (["--labels", "trpo@state"], "holds no runs: give one of the labels logged for PointGoal1: cpo@state, ppo@state."),
+        (["--task", "PointGoal2"], "PointGoal2 does not exist: give a --task with logged runs under --runs-dir."),
     ):
         with pytest.raises(SystemExit):
             episode_costs.main(["--runs-dir", str(tmp_path), *arguments])
         assert message in capsys.readouterr().err
+    (tmp_path / "PointButton1").mkdir()
+    with pytest.raises(ValueError, match="holds no run labels: run the suite on PointButton1 first"):
+        episode_costs.read_runs(tmp_path, "PointButton1", [], None, 200.0)
 
 
 def test_a_locked_run_is_left_to_the_process_holding_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
