@@ -30,7 +30,7 @@ from safety_suite import RUNS, TRAINING_COLUMNS, read_csv, write_json_atomically
 def check_threshold(threshold: float) -> None:
     """
     :param threshold: an episode cost
-    :raises ValueError: when it is not a positive number
+    :raises ValueError: when it is not a finite positive number
     """
     if not threshold > 0 or math.isinf(threshold):
         raise ValueError(f"--threshold {threshold}: give a finite episode cost above 0.")
@@ -45,7 +45,7 @@ def large_episodes(run_dir: Path, threshold: float) -> dict[str, Any] | None:
         ``cost_regret``, ``large_episodes`` (``[timestep, cost]`` of each large one, in step order), ``large_cost``
         (their sum), ``large_share`` (of ``total_cost``; 0 without cost), ``largest_episode_cost`` and
         ``cost_regret_without_large``; None when the run has logged no training episode
-    :raises ValueError: when ``threshold`` is not positive
+    :raises ValueError: when ``threshold`` is not finite and positive
     """
     check_threshold(threshold)
     episodes = read_csv(run_dir / "training_episodes.csv", TRAINING_COLUMNS)
@@ -80,7 +80,7 @@ def read_runs(runs_dir: Path, task: str, labels: Sequence[str], budget: int | No
     :param threshold: an episode whose cost is at least this is large
     :return: one record per run folder with a logged training episode (``label``, ``seed``, ``budget``,
         ``finished`` and the keys of :func:`large_episodes`), sorted by label, budget and seed
-    :raises ValueError: when the task or a label has no run folders, no run has the budget, or the threshold is not
+    :raises ValueError: when the task or a label has no run folders, no run has the budget, or the threshold is not finite
         positive
     """
     check_threshold(threshold)
