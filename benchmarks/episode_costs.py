@@ -80,8 +80,8 @@ def read_runs(runs_dir: Path, task: str, labels: Sequence[str], budget: int | No
     :param threshold: an episode whose cost is at least this is large
     :return: one record per run folder with a logged training episode (``label``, ``seed``, ``budget``,
         ``finished`` and the keys of :func:`large_episodes`), sorted by label, budget and seed
-    :raises ValueError: when the task or a label has no run folders, no run has the budget, or the threshold is not finite
-        positive
+    :raises ValueError: when the task or a label has no run folders, no run has the budget, or the threshold is not
+        finite and positive
     """
     check_threshold(threshold)
     records = []
