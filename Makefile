@@ -6,6 +6,8 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 # pytest-xdist worker processes for the tests: one per core of a 2-core machine; 0 runs them in this process.
 PYTEST_WORKERS ?= 2
+# the slowest tests, listed after every run: the suite must stay under 15 minutes on 2 cores.
+PYTEST_DURATIONS ?= 20
 
 .PHONY: install demo test test-all lint format type bench clean
 
@@ -23,10 +25,10 @@ demo: $(STAMP)
 	$(BIN)/python -m sb3_latent_barrier.demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow" -q -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m "not slow" -q -n $(PYTEST_WORKERS) --durations=$(PYTEST_DURATIONS) $(PYTEST_ARGS)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --durations=$(PYTEST_DURATIONS) $(PYTEST_ARGS)
 
 LINT_PATHS := sb3_latent_barrier envs_bullet tests benchmarks
 
