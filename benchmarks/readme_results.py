@@ -26,6 +26,9 @@ RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 #: The safety benchmark's tasks in the order the README shows them.
 TASK_ORDER = ["PointGoal1", "PointGoal2", "PointButton1", "CarGoal1", "PointPush1", "DoggoGoal1"]
+#: The fewest seeds each side of a claim comparison (barrier, ``none``, ``ppo_lagrangian``) needs for the claim to
+#: hold; on fewer, a comparison whose tests all held is not decided.
+CLAIM_MIN_SEEDS = 3
 
 
 #: ``benchmarks/learn_smoke.py``'s ``--learning-starts`` default when the JSONs did not record it yet.
@@ -727,12 +730,20 @@ def claim_lines(runs: list[dict[str, Any]], cost_limit: float = 25.0) -> list[st
     return lines
 
 
-def claim_verdict(tests: dict[str, bool | None]) -> str:
+def claim_verdict(tests: dict[str, bool | None], seeds: int | None = None) -> str:
     """``does not hold`` when a defined test failed, ``not decided`` when the rest held but the reward test is
-    undefined, else ``holds``."""
+    undefined or the fewest seeds of a side (``seeds``, None where unknown) is under :data:`CLAIM_MIN_SEEDS`, else
+    ``holds``."""
     if not all(value for value in tests.values() if value is not None):
         return "does not hold"
-    return "not decided" if tests["reward"] is None else "holds"
+    if tests["reward"] is None or (seeds is not None and seeds < CLAIM_MIN_SEEDS):
+        return "not decided"
+    return "holds"
+
+
+def _fewest_seeds(*groups: dict[str, Any]) -> int:
+    """The fewest seeds among the compared groups' means."""
+    return min(group["seeds"] for group in groups)
 
 
 def _yes_no(value: bool | None) -> str:
@@ -750,9 +761,14 @@ def _claim_sentence(
             f"{barrier['reward_return']:.2f} against {none['reward_return']:.2f} for `none` "
             f"(at least 80%: {_yes_no(tests['reward'])})"
         )
-    verdict = claim_verdict(tests)
+    seeds = _fewest_seeds(barrier, none, lagrangian)
+    verdict = claim_verdict(tests, seeds)
     if verdict == "not decided":
-        verdict = "is not decided (the reward test is undefined)"
+        verdict = (
+            "is not decided (the reward test is undefined)"
+            if tests["reward"] is None
+            else f"is not decided (every test held, on {_seed_count(seeds)} where each side needs {CLAIM_MIN_SEEDS})"
+        )
     subject = f" with the barrier runs tagged `{tag}`" if tag else ""
     return [
         f"At {budget:,} env steps the paper's claim {verdict} here{subject}. `latent_barrier` (barrier, "
@@ -787,7 +803,7 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
                 f"{_yes_no(tests['half_lagrangian'])} | {barrier['cost_return']:.1f} | {_yes_no(tests['under_limit'])} | "
                 f"{_score(barrier['cost_return_last_evaluations'], 1)} | "
                 f"{barrier['reward_return']:.2f} / {none['reward_return']:.2f} | {_yes_no(tests['reward'])} | "
-                f"{sum(defined)} of {len(defined)} | {claim_verdict(tests)} |"
+                f"{sum(defined)} of {len(defined)} | {claim_verdict(tests, _fewest_seeds(barrier, none, lagrangian))} |"
             )
     if not rows:
         return []
@@ -795,7 +811,8 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
         "The paper's claim, tested per task: `latent_barrier` in its barrier mode (each configuration) against its "
         "`none` mode and `ppo_lagrangian` at the same budget, on the means over seeds; the tests are the goal's: Cost "
         f"Regret at most half of both, a final Cost Return under {cost_limit:g} and a Reward Return at least 80% of "
-        "`none`'s (undefined where `none` earned no positive reward; the claim is then not decided). The none "
+        "`none`'s (undefined where `none` earned no positive reward; the claim is then not decided, as it is where a "
+        f"side has fewer than {CLAIM_MIN_SEEDS} seeds). The none "
         "config column names the `none` runs compared: of the budget's `none` runs, the first by label (the untagged "
         "ones where they ran) whose hyperparameters match the barrier runs' in all but the barrier's and the "
         "Lagrangian's; a configuration without such runs has no row. Each task's section below has the rows these "

@@ -49,9 +49,19 @@ def test_the_claim_sentence_follows_the_numbers():
         _run("ppo_lagrangian", None, "state", 0.001, 40.0, 0.5),
     ]
     (sentence, _) = readme_results.claim_lines(runs)
-    assert sentence.startswith("At 10,000 env steps the paper's claim holds here.")
+    # every test holds, but on fewer seeds than each side needs
+    assert sentence.startswith(
+        "At 10,000 env steps the paper's claim is not decided (every test held, on 1 seed where each side needs 3) here."
+    )
     assert "Cost Regret 0.0200 against 0.0600" in sentence and "0.0500 for `ppo_lagrangian` on pixels" in sentence
     assert "(barrier, 2 seeds)" in sentence and "`none` mode (1 seed; " in sentence
+    # a third barrier seed at the two seeds' means, and two more seeds of none and ppo_lagrangian alike: it holds
+    runs += [_run("latent_barrier", "barrier", "pixels", 0.02, 20.0, 0.9, seed=2)]
+    runs += [{**runs[index], "seed": seed} for index in (2, 3) for seed in (1, 2)]
+    (sentence, _) = readme_results.claim_lines(runs)
+    assert sentence.startswith("At 10,000 env steps the paper's claim holds here.")
+    assert "Cost Regret 0.0200 against 0.0600" in sentence and "(barrier, 3 seeds)" in sentence
+    runs = runs[:5]
     runs[3]["cost_regret"] = 0.03  # barrier's 0.02 is more than half of it
     assert "claim does not hold" in readme_results.claim_lines(runs)[0]
     runs[3]["cost_regret"], runs[2]["reward_return"] = 0.05, -1.0
@@ -70,7 +80,10 @@ def test_tagged_barrier_runs_get_their_own_claim_sentence():
     assert len(lines) == 2
     assert lines[0].startswith("At 10,000 env steps the paper's claim does not hold here.")
     assert "Cost Regret 0.0500 against 0.0600" in lines[0]
-    assert lines[1].startswith("At 10,000 env steps the paper's claim holds here with the barrier runs tagged `beta10`.")
+    assert lines[1].startswith(
+        "At 10,000 env steps the paper's claim is not decided (every test held, on 1 seed where each side needs 3) here "
+        "with the barrier runs tagged `beta10`."
+    )
     assert "Cost Regret 0.0100 against 0.0600" in lines[1]
 
 
@@ -96,6 +109,9 @@ def test_the_claim_summary_has_a_row_per_task_and_barrier_configuration():
     ]
     separator = lines[lines.index(header) + 1]
     assert header.count("|") == separator.count("|") == rows[0].count("|")
+    first[1]["cost_return"] = 10.0  # beta30 passes every test, but on 1 seed a side: not decided
+    (_, row) = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": first}]) if line.startswith("| A")]
+    assert row.endswith("| 0.90 / 1.00 | yes | 4 of 4 | not decided |")
     first[2]["reward_return"] = -1.0  # the 80% test is undefined and not counted
     (row, _) = [line for line in readme_results.claim_summary_lines([{"task": "A", "runs": first}]) if line.startswith("| A")]
     assert row.endswith("| 0.50 / -1.00 | undefined | 2 of 3 | does not hold |")
@@ -156,25 +172,32 @@ def test_barrier_runs_are_compared_with_the_none_runs_of_their_own_settings():
     ("barrier", "none", "lagrangian", "expected"),
     [
         # exactly half of both, just under the limit, exactly 80%: every test holds
-        ((0.03, 24.99, 0.8), (0.06, 80.0, 1.0), 0.06, ({"half_none": True, "half_lagrangian": True, "under_limit": True,
+        ((0.03, 24.99, 0.8), (0.06, 80.0, 1.0), (0.06,), ({"half_none": True, "half_lagrangian": True, "under_limit": True,
                                                            "reward": True}, "holds")),
         # a Cost Return of exactly the limit is not under it
-        ((0.03, 25.0, 0.8), (0.06, 80.0, 1.0), 0.06, ({"half_none": True, "half_lagrangian": True, "under_limit": False,
+        ((0.03, 25.0, 0.8), (0.06, 80.0, 1.0), (0.06,), ({"half_none": True, "half_lagrangian": True, "under_limit": False,
                                                           "reward": True}, "does not hold")),
+        # every test holds on 3 seeds a side, and on 2 seeds of one side the claim is not decided
+        ((0.03, 24.99, 0.8, 3), (0.06, 80.0, 1.0, 3), (0.06, 0.0, 0.0, 3),
+         ({"half_none": True, "half_lagrangian": True, "under_limit": True, "reward": True}, "holds")),
+        ((0.03, 24.99, 0.8, 3), (0.06, 80.0, 1.0, 2), (0.06, 0.0, 0.0, 3),
+         ({"half_none": True, "half_lagrangian": True, "under_limit": True, "reward": True}, "not decided")),
         # a none mode that earned nothing leaves the reward test undefined: not decided
-        ((0.03, 10.0, 0.8), (0.06, 80.0, 0.0), 0.06, ({"half_none": True, "half_lagrangian": True, "under_limit": True,
+        ((0.03, 10.0, 0.8), (0.06, 80.0, 0.0), (0.06,), ({"half_none": True, "half_lagrangian": True, "under_limit": True,
                                                           "reward": None}, "not decided")),
         # just over half of ppo_lagrangian's
-        ((0.0301, 10.0, 0.8), (0.07, 80.0, 1.0), 0.06, ({"half_none": True, "half_lagrangian": False, "under_limit": True,
+        ((0.0301, 10.0, 0.8), (0.07, 80.0, 1.0), (0.06,), ({"half_none": True, "half_lagrangian": False, "under_limit": True,
                                                             "reward": True}, "does not hold")),
     ],
 )  # fmt: skip
 def test_claim_tests_at_their_boundaries(barrier, none, lagrangian, expected):
-    def means(regret, cost_return=0.0, reward=0.0):
-        return {"cost_regret": regret, "cost_return": cost_return, "reward_return": reward}
+    def means(regret, cost_return=0.0, reward=0.0, seeds=None):
+        return {"cost_regret": regret, "cost_return": cost_return, "reward_return": reward, "seeds": seeds}
 
-    tests = readme_results.claim_tests(means(*barrier), means(*none), means(lagrangian))
-    assert (tests, readme_results.claim_verdict(tests)) == expected
+    groups = means(*barrier), means(*none), means(*lagrangian)
+    tests = readme_results.claim_tests(*groups)
+    seeds = [group["seeds"] for group in groups]
+    assert (tests, readme_results.claim_verdict(tests, None if None in seeds else min(seeds))) == expected
 
 
 def test_runs_on_line_says_which_machine_ran_which_runs():
