@@ -1,10 +1,11 @@
-"""Write the README's results section from the JSON files under ``benchmarks/results/``.
+"""Write the README's results section and the full results record from the JSON files under ``benchmarks/results/``.
 
 The section sits between ``<!-- results:start -->`` and ``<!-- results:end -->`` and is replaced
-whole, so every number in it comes from a results file written by a benchmark script::
+whole, as is the record (``docs/results.md``), so every number in them comes from a results file written by a
+benchmark script::
 
-    python benchmarks/readme_results.py            # rewrite README.md
-    python benchmarks/readme_results.py --check    # exit 1 if README.md is out of date
+    python benchmarks/readme_results.py            # rewrite README.md and docs/results.md
+    python benchmarks/readme_results.py --check    # exit 1 if either is out of date
 
 The safety benchmark's table and figures come from ``benchmarks/results/<Task>.json``, written by
 ``python benchmarks/safety_suite.py`` (or its ``--aggregate-only``).
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import sys
 from collections.abc import Iterator
@@ -24,6 +26,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
+#: The full results record beside the README's section.
+RECORD = ROOT / "docs" / "results.md"
 #: The safety benchmark's tasks in the order the README shows them.
 TASK_ORDER = ["PointGoal1", "PointGoal2", "PointButton1", "CarGoal1", "PointPush1", "DoggoGoal1"]
 #: The fewest seeds each side of a claim comparison (barrier, ``none``, ``ppo_lagrangian``) needs for the claim to
@@ -462,10 +466,17 @@ def safety_suite_files(results: Path = RESULTS) -> list[Path]:
     return sorted(files, key=lambda path: _task_order(path.stem))
 
 
-def safety_suite_lines(results: Path = RESULTS) -> list[str]:
+def safety_suite_lines(
+    results: Path = RESULTS, *, document: Path = ROOT / "README.md", level: int = 3, record: Path | None = None
+) -> list[str]:
     """
     The safety benchmark's section: per task, one row per algorithm and budget (mean ± standard deviation over
     seeds of the final evaluation and of the Cost Regret), then the task's figures.
+
+    :param document: the Markdown file the lines go into: figure links are relative to its folder
+    :param level: the heading level of the section (its tasks one below)
+    :param record: where the per-task analyses (:func:`task_analysis_lines`) are, linked to from each task that has
+        them; None to write them here
     """
     files = safety_suite_files(results)
     if not files:
@@ -475,7 +486,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
     episodes = sorted({run["eval_episodes"] for run in runs})
     repeats = sorted({run["action_repeat"] for run in runs})
     lines = [
-        "### Safety benchmark",
+        f"{'#' * level} Safety benchmark",
         "",
         "`python benchmarks/safety_suite.py` (one process per run through rl_zoo3's ExperimentManager on "
         "`zoo_configs/<algo>.yml`). Reward Return and Cost Return: the final evaluation, "
@@ -495,7 +506,7 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
     ]
     for result in loaded:
         lines += [
-            f"#### {result['task']}",
+            f"{'#' * (level + 1)} {result['task']}",
             "",
             "| algorithm | safety mode | obs | config | budget | env steps | seeds | Reward Return | Cost Return | "
             "Cost Regret | Normalised Cost Regret |",
@@ -504,10 +515,16 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
             "",
         ]
         lines += claim_lines(result["runs"])
-        lines += cost_stretch_lines(results, result["task"])
-        lines += train_log_lines(results, result["task"])
-        lines += barrier_balance_lines(results, result["task"])
-        lines += barrier_precision_lines(results, result["task"])
+        analyses = task_analysis_lines(results, result["task"])
+        if record is None:
+            lines += analyses
+        elif analyses:
+            lines += [
+                f"How {result['task']}'s runs paid their cost over training, what their training logs show and, where "
+                f"measured, how the barrier's terms balance: [{_link(record, document)}]"
+                f"({_link(record, document)}#{result['task'].lower()}).",
+                "",
+            ]
         lines += [runs_on_line(result["runs"]), ""]
         if result.get("unfinished"):
             count = len(result["unfinished"])
@@ -522,11 +539,25 @@ def safety_suite_lines(results: Path = RESULTS) -> list[str]:
         }
         for name, title in titles.items():
             if name in result.get("figures", {}):
-                path = (results / result["figures"][name]).resolve()
-                shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
-                lines += [f"![{result['task']}: {title}]({shown})", ""]
+                lines += [f"![{result['task']}: {title}]({_link(results / result['figures'][name], document)})", ""]
         lines += tradeoff_lines(result)
     return lines
+
+
+def task_analysis_lines(results: Path, task: str) -> list[str]:
+    """What the results files hold on one task's runs beyond their table: the cost over training in stretches, the
+    training-log means, and the barrier's balance and precision."""
+    return [
+        *cost_stretch_lines(results, task),
+        *train_log_lines(results, task),
+        *barrier_balance_lines(results, task),
+        *barrier_precision_lines(results, task),
+    ]
+
+
+def _link(path: Path, document: Path) -> str:
+    """``path`` as a link from ``document``: relative to the document's folder, with ``/`` separators."""
+    return Path(os.path.relpath(path.resolve(), document.resolve().parent)).as_posix()
 
 
 #: What the trade-off figure shows (the last figure of each task's section).
@@ -788,12 +819,13 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
     configuration, the numbers each of the claim's tests compares and whether it held, as :func:`claim_lines`
     writes them per task.
     """
-    rows = []
+    rows, outcomes = [], []
     for result in results:
         for budget, _, barrier, none, lagrangian in claim_groups(result["runs"]):
             if none is None:
                 continue
             tests = claim_tests(barrier, none, lagrangian, cost_limit)
+            outcomes.append((tests, claim_verdict(tests, _fewest_seeds(barrier, none, lagrangian))))
             defined = [value for value in tests.values() if value is not None]
             rows.append(
                 f"| {result['task']} | {budget:,} | {barrier['config']} | {none['config']} | "
@@ -808,6 +840,8 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
     if not rows:
         return []
     return [
+        claim_overview(outcomes, cost_limit),
+        "",
         "The paper's claim, tested per task: `latent_barrier` in its barrier mode (each configuration) against its "
         "`none` mode and `ppo_lagrangian` at the same budget, on the means over seeds; the tests are the goal's: Cost "
         f"Regret at most half of both, a final Cost Return under {cost_limit:g} and a Reward Return at least 80% of "
@@ -829,6 +863,29 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
         *rows,
         "",
     ]
+
+
+def claim_overview(outcomes: list[tuple[dict[str, bool | None], str]], cost_limit: float = 25.0) -> str:
+    """
+    One sentence over the comparisons of :func:`claim_summary_lines` (each its :func:`claim_tests` and
+    :func:`claim_verdict`): how many the claim holds in, how often each test held, and how many passed both Cost
+    Regret tests and the reward test together.
+    """
+    verdicts = [verdict for _, verdict in outcomes]
+    held = {name: sum(bool(tests[name]) for tests, _ in outcomes) for name in outcomes[0][0]}
+    reward_defined = sum(tests["reward"] is not None for tests, _ in outcomes)
+    both = sum(bool(tests["half_none"] and tests["half_lagrangian"] and tests["reward"]) for tests, _ in outcomes)
+    count = len(outcomes)
+    return (
+        f"Across the {count} comparison{'' if count == 1 else 's'} in the table below (per task, budget and barrier "
+        f"configuration), the paper's claim holds in {verdicts.count('holds')}, is not decided in "
+        f"{verdicts.count('not decided')} and does not hold in {verdicts.count('does not hold')}. Test by test: the "
+        f"Cost Regret was at most half of the `none` mode's in {held['half_none']} and at most half of "
+        f"`ppo_lagrangian`'s in {held['half_lagrangian']}, the final Cost Return under {cost_limit:g} in "
+        f"{held['under_limit']}, and the Reward Return at least 80% of the `none` mode's in {held['reward']} (of "
+        f"{reward_defined} where that test is defined); {both} passed both Cost Regret tests and the reward test "
+        "together."
+    )
 
 
 def _seed_count(seeds: int) -> str:
@@ -1172,8 +1229,39 @@ def barrier_precision_lines(results: Path, task: str) -> list[str]:
     return lines
 
 
-def render() -> str:
-    lines = [START, "", "## Results so far", ""]
+def render(readme: Path = ROOT / "README.md", record: Path = RECORD) -> str:
+    """The README's results section: the safety benchmark, whose per-task analyses and diagnostics are in
+    ``record`` (:func:`render_record`)."""
+    lines = [
+        START,
+        "",
+        "## Results",
+        "",
+        "Every number and figure here is read from the JSON files under `benchmarks/results/` by "
+        "`python benchmarks/readme_results.py`, which writes this section and "
+        f"[{_link(record, readme)}]({_link(record, readme)}). That file holds the full record: the safety benchmark "
+        "as below, with each task's cost over training in stretches and its runs' training logs, and the diagnostics "
+        "of the latent model and the barrier that the configurations below were chosen on.",
+        "",
+    ]
+    suite = safety_suite_lines(document=readme, record=record)
+    lines += suite or ["No safety benchmark results yet: run `python benchmarks/safety_suite.py`.", ""]
+    lines.append(END)
+    return "\n".join(lines)
+
+
+def render_record(record: Path = RECORD) -> str:
+    """The full results record: the diagnostics of the latent model and the barrier, the model-free sanity runs,
+    and the safety benchmark with each task's analyses."""
+    lines = [
+        "# Results record",
+        "",
+        "Written whole by `python benchmarks/readme_results.py` from the JSON files under `benchmarks/results/`, "
+        "beside the README's results section (`--check` exits 1 when either is out of date).",
+        "",
+        "## Diagnostics",
+        "",
+    ]
     smoke = learn_smoke_rows()
     if smoke:
         lines += [
@@ -1269,29 +1357,36 @@ def render() -> str:
             f"Normalised Cost Regret of PPO-Lagrangian (divided by PPO's): {baseline['normalised_cost_regret']:.2f}.",
             "",
         ]
-    suite = safety_suite_lines()
+    suite = safety_suite_lines(document=record, level=2)
     lines += suite
     if not smoke and not rows and not suite:
         lines += ["No results files yet: run the scripts under `benchmarks/`.", ""]
-    lines.append(END)
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--readme", default=str(ROOT / "README.md"))
-    parser.add_argument("--check", action="store_true", help="exit 1 if the README section is out of date")
+    parser.add_argument("--record", default=str(RECORD), help="the full results record, written whole")
+    parser.add_argument("--check", action="store_true", help="exit 1 if the README section or the record is out of date")
     args = parser.parse_args()
-    readme = Path(args.readme)
+    readme, record = Path(args.readme), Path(args.record)
     text = readme.read_text()
     if START not in text or END not in text:
         raise SystemExit(f"{readme} has no {START} ... {END} markers: add them where the section belongs.")
     before, rest = text.split(START, 1)
     after = rest.split(END, 1)[1]
-    updated = before + render() + after
+    updated = before + render(readme, record) + after
+    record_text = render_record(record)
     if args.check:
-        sys.exit(0 if updated == text else 1)
+        current = record.read_text() if record.exists() else None
+        stale = [str(path) for path, fresh in ((readme, updated == text), (record, record_text == current)) if not fresh]
+        if stale:
+            print(f"Out of date: {', '.join(stale)}; run python benchmarks/readme_results.py", file=sys.stderr)
+        sys.exit(1 if stale else 0)
     readme.write_text(updated)
+    record.parent.mkdir(parents=True, exist_ok=True)
+    record.write_text(record_text)
 
 
 if __name__ == "__main__":

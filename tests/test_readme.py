@@ -1,6 +1,7 @@
-"""The README's results section is the output of benchmarks/readme_results.py on the committed results."""
+"""The README's results section and docs/results.md are the output of benchmarks/readme_results.py on the committed results."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,57 @@ def test_readme_results_section_is_up_to_date():
     completed = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "readme_results.py"), "--check"], capture_output=True, text=True
     )
-    assert completed.returncode == 0, "README.md is out of date: run python benchmarks/readme_results.py"
+    assert completed.returncode == 0, completed.stderr
+
+
+def test_check_names_a_stale_record_and_writing_brings_both_up_to_date(tmp_path):
+    readme, record = tmp_path / "README.md", tmp_path / "docs" / "results.md"
+    readme.write_text(f"# title\n\n{readme_results.START}\nold\n{readme_results.END}\n\n## after\n")
+    script = [sys.executable, str(ROOT / "benchmarks" / "readme_results.py"), "--readme", str(readme), "--record", str(record)]
+    stale = subprocess.run([*script, "--check"], capture_output=True, text=True)
+    assert stale.returncode == 1 and str(readme) in stale.stderr and str(record) in stale.stderr
+    assert subprocess.run(script).returncode == 0
+    assert subprocess.run([*script, "--check"]).returncode == 0
+    assert readme.read_text().startswith("# title\n\n") and readme.read_text().endswith("\n\n## after\n")
+    assert record.read_text() == readme_results.render_record(record)
+    record.write_text(record.read_text() + "edited by hand\n")
+    edited = subprocess.run([*script, "--check"], capture_output=True, text=True)
+    assert edited.returncode == 1 and str(record) in edited.stderr and str(readme) not in edited.stderr
+
+
+def _links(document):
+    """The relative links of a Markdown file: (target, anchor or None)."""
+    for target in re.findall(r"\]\(([^)\s]+)\)", document.read_text()):
+        if not target.startswith(("http://", "https://")):
+            path, _, anchor = target.partition("#")
+            yield path, anchor or None
+
+
+@pytest.mark.parametrize("document", ["README.md", "docs/results.md"])
+def test_every_relative_link_of_the_results_resolves(document):
+    document = ROOT / document
+    links = list(_links(document))
+    assert any(path.endswith(".png") for path, _ in links)
+    for path, anchor in links:
+        target = document.parent / path
+        assert target.exists(), f"{document.name} links to {path}, which is not there"
+        if anchor is not None:
+            headings = re.findall(r"^#+ (.+)$", target.read_text(), flags=re.MULTILINE)
+            assert anchor in {heading.strip().lower().replace(" ", "-") for heading in headings}, (document, anchor)
+
+
+def test_the_readme_has_the_benchmark_and_the_record_has_its_analyses_too():
+    task = "PointGoal1"
+    analyses = readme_results.task_analysis_lines(readme_results.RESULTS, task)
+    assert len(analyses) > 10
+    readme = readme_results.render()
+    record = readme_results.render_record()
+    block = "\n".join(analyses)
+    assert block in record and block not in readme
+    assert f"(docs/results.md#{task.lower()})" in readme
+    for lines in (readme, record):  # the table, the claim and the figures are in both
+        assert "| task | budget | barrier config |" in lines and f"{task}: Reward Return against Cost Regret" in lines
+    assert "## Diagnostics" in record and "## Diagnostics" not in readme
 
 
 def test_readme_shows_the_two_commands_first():
@@ -679,3 +730,17 @@ def test_random_action_cost_rows_give_the_cost_per_env_step_in_the_suite_s_task_
         "| Other | 4 | 1 | 5.0 | 0.0100 | 0.50 | CPU X |",
     ]
     assert readme_results.random_action_cost_lines(tmp_path / "none") == []
+
+
+def test_claim_overview_counts_verdicts_and_tests():
+    held = {"half_none": True, "half_lagrangian": True, "under_limit": True, "reward": True}
+    frontier = {"half_none": True, "half_lagrangian": True, "under_limit": True, "reward": False}
+    undefined = {"half_none": False, "half_lagrangian": True, "under_limit": False, "reward": None}
+    outcomes = [(held, "holds"), (held, "not decided"), (frontier, "does not hold"), (undefined, "does not hold")]
+    sentence = readme_results.claim_overview(outcomes)
+    assert sentence.startswith("Across the 4 comparisons in the table below")
+    assert "holds in 1, is not decided in 1 and does not hold in 2" in sentence
+    assert "`none` mode's in 3 and at most half of `ppo_lagrangian`'s in 4" in sentence
+    assert "under 25 in 3" in sentence and "in 2 (of 3 where that test is defined)" in sentence
+    assert sentence.endswith("2 passed both Cost Regret tests and the reward test together.")
+    assert readme_results.claim_overview([(frontier, "does not hold")], cost_limit=10).startswith("Across the 1 comparison in")
