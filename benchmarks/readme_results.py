@@ -1240,8 +1240,8 @@ def render(readme: Path = ROOT / "README.md", record: Path = RECORD) -> str:
         "Every number and figure here is read from the JSON files under `benchmarks/results/` by "
         "`python benchmarks/readme_results.py`, which writes this section and "
         f"[{_link(record, readme)}]({_link(record, readme)}). That file holds the full record: the safety benchmark "
-        "as below, with each task's cost over training in stretches and its runs' training logs, and the diagnostics "
-        "of the latent model and the barrier that the configurations below were chosen on.",
+        "as below, with each task's cost over training in stretches and its runs' training logs, and the diagnostic "
+        "runs of the latent model, the safety predictor and the barrier.",
         "",
     ]
     suite = safety_suite_lines(document=readme, record=record)
