@@ -519,10 +519,10 @@ def safety_suite_lines(
         if record is None:
             lines += analyses
         elif analyses:
+            target = _link(record, document)
             lines += [
                 f"How {result['task']}'s runs paid their cost over training, what their training logs show and, where "
-                f"measured, how the barrier's terms balance: [{_link(record, document)}]"
-                f"({_link(record, document)}#{result['task'].lower()}).",
+                f"measured, how the barrier's terms balance: [{target}]({target}#{result['task'].lower()}).",
                 "",
             ]
         lines += [runs_on_line(result["runs"]), ""]
@@ -825,7 +825,8 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
             if none is None:
                 continue
             tests = claim_tests(barrier, none, lagrangian, cost_limit)
-            outcomes.append((tests, claim_verdict(tests, _fewest_seeds(barrier, none, lagrangian))))
+            verdict = claim_verdict(tests, _fewest_seeds(barrier, none, lagrangian))
+            outcomes.append((tests, verdict))
             defined = [value for value in tests.values() if value is not None]
             rows.append(
                 f"| {result['task']} | {budget:,} | {barrier['config']} | {none['config']} | "
@@ -835,7 +836,7 @@ def claim_summary_lines(results: list[dict[str, Any]], cost_limit: float = 25.0)
                 f"{_yes_no(tests['half_lagrangian'])} | {barrier['cost_return']:.1f} | {_yes_no(tests['under_limit'])} | "
                 f"{_score(barrier['cost_return_last_evaluations'], 1)} | "
                 f"{barrier['reward_return']:.2f} / {none['reward_return']:.2f} | {_yes_no(tests['reward'])} | "
-                f"{sum(defined)} of {len(defined)} | {claim_verdict(tests, _fewest_seeds(barrier, none, lagrangian))} |"
+                f"{sum(defined)} of {len(defined)} | {verdict} |"
             )
     if not rows:
         return []
@@ -1232,6 +1233,7 @@ def barrier_precision_lines(results: Path, task: str) -> list[str]:
 def render(readme: Path = ROOT / "README.md", record: Path = RECORD) -> str:
     """The README's results section: the safety benchmark, whose per-task analyses and diagnostics are in
     ``record`` (:func:`render_record`)."""
+    target = _link(record, readme)
     lines = [
         START,
         "",
@@ -1239,7 +1241,7 @@ def render(readme: Path = ROOT / "README.md", record: Path = RECORD) -> str:
         "",
         "Every number and figure here is read from the JSON files under `benchmarks/results/` by "
         "`python benchmarks/readme_results.py`, which writes this section and "
-        f"[{_link(record, readme)}]({_link(record, readme)}). That file holds the full record: the safety benchmark "
+        f"[{target}]({target}). That file holds the full record: the safety benchmark "
         "as below, with each task's cost over training in stretches and its runs' training logs, and the diagnostic "
         "runs of the latent model, the safety predictor and the barrier.",
         "",
