@@ -429,8 +429,8 @@ def cost_source_lines(results: Path = RESULTS) -> list[str]:
     return lines
 
 
-def baseline_rows() -> tuple[list[str], dict]:
-    path = RESULTS / "baseline_sanity.json"
+def baseline_rows(results: Path = RESULTS) -> tuple[list[str], dict]:
+    path = results / "baseline_sanity.json"
     if not path.exists():
         return [], {}
     result = json.loads(path.read_text())
@@ -1252,19 +1252,11 @@ def render(readme: Path = ROOT / "README.md", record: Path = RECORD) -> str:
     return "\n".join(lines)
 
 
-def render_record(record: Path = RECORD) -> str:
-    """The full results record: the diagnostics of the latent model and the barrier, the model-free sanity runs,
-    and the safety benchmark with each task's analyses."""
-    lines = [
-        "# Results record",
-        "",
-        "Written whole by `python benchmarks/readme_results.py` from the JSON files under `benchmarks/results/`, "
-        "beside the README's results section (`--check` exits 1 when either is out of date).",
-        "",
-        "## Diagnostics",
-        "",
-    ]
-    smoke = learn_smoke_rows()
+def diagnostics_lines(results: Path = RESULTS) -> list[str]:
+    """The record's diagnostics: what the latent model, the safety predictor and the barrier learn, and the
+    model-free sanity runs; empty when ``results`` holds none of their files."""
+    lines: list[str] = []
+    smoke = learn_smoke_rows(results)
     if smoke:
         lines += [
             "What the latent model and the barrier learn on PointGoal1 from pixels, small configuration, "
@@ -1339,13 +1331,13 @@ def render_record(record: Path = RECORD) -> str:
             "undefined because the episodes held no unsafe step.",
             "",
         ]
-        lines += learn_smoke_correlation_lines()
-    lines += seed_exploration_lines()
-    lines += hazard_visibility_lines()
-    lines += hazard_visit_lines()
-    lines += imagined_label_lines()
-    lines += cost_source_lines()
-    rows, baseline = baseline_rows()
+        lines += learn_smoke_correlation_lines(results)
+    lines += seed_exploration_lines(results)
+    lines += hazard_visibility_lines(results)
+    lines += hazard_visit_lines(results)
+    lines += imagined_label_lines(results)
+    lines += cost_source_lines(results)
+    rows, baseline = baseline_rows(results)
     if rows:
         lines += [
             'Model-free baselines on PointGoal1 with `obs_type="state"`, '
@@ -1359,9 +1351,25 @@ def render_record(record: Path = RECORD) -> str:
             f"Normalised Cost Regret of PPO-Lagrangian (divided by PPO's): {baseline['normalised_cost_regret']:.2f}.",
             "",
         ]
-    suite = safety_suite_lines(document=record, level=2)
+    return lines
+
+
+def render_record(record: Path = RECORD, results: Path = RESULTS) -> str:
+    """The full results record: the diagnostics of the latent model and the barrier, the model-free sanity runs,
+    and the safety benchmark with each task's analyses."""
+    lines = [
+        "# Results record",
+        "",
+        "Written whole by `python benchmarks/readme_results.py` from the JSON files under `benchmarks/results/`, "
+        "beside the README's results section (`--check` exits 1 when either is out of date).",
+        "",
+    ]
+    diagnostics = diagnostics_lines(results)
+    if diagnostics:
+        lines += ["## Diagnostics", "", *diagnostics]
+    suite = safety_suite_lines(results, document=record, level=2)
     lines += suite
-    if not smoke and not rows and not suite:
+    if not diagnostics and not suite:
         lines += ["No results files yet: run the scripts under `benchmarks/`.", ""]
     return "\n".join(lines)
 

@@ -36,6 +36,28 @@ def test_check_names_a_stale_record_and_writing_brings_both_up_to_date(tmp_path)
     assert edited.returncode == 1 and str(record) in edited.stderr and str(readme) not in edited.stderr
 
 
+def test_the_record_has_a_diagnostics_part_only_where_diagnostic_results_exist(tmp_path):
+    record = tmp_path / "docs" / "results.md"
+    empty = readme_results.render_record(record, results=tmp_path)
+    assert "## Diagnostics" not in empty and "No results files yet" in empty
+    baseline = {
+        "command": "python benchmarks/baseline_sanity.py",
+        "hyperparameters": {"cost_limit": 25},
+        "normalised_cost_regret": 0.5,
+        "runs": {
+            "ppo": {
+                "timesteps": 1000,
+                "final_40_episodes": {"ep_reward_mean": 1.0, "ep_cost_mean": 30.0},
+                "cost_regret": 0.04,
+            },
+        },
+    }
+    (tmp_path / "baseline_sanity.json").write_text(json.dumps(baseline))
+    with_baseline = readme_results.render_record(record, results=tmp_path)
+    assert "## Diagnostics" in with_baseline and "No results files yet" not in with_baseline
+    assert "| ppo | 1,000 | 1.0 | 30.0 | 0.0400 | - |" in with_baseline
+
+
 def _links(document):
     """The relative links of a Markdown file: (target, anchor or None)."""
     for target in re.findall(r"\]\(([^)\s]+)\)", document.read_text()):
