@@ -1230,6 +1230,107 @@ def barrier_precision_lines(results: Path, task: str) -> list[str]:
     return lines
 
 
+#: The update speed's targets at the reference sizes: seconds per update, the work's tolerance around the reference
+#: implementation's GFLOP, the share of the matmul peak of the update's precision achieved (bf16 where it ran in
+#: bf16; on a CPU without fast bf16 the bf16 peak is an emulation's, which any fp32 update exceeds), and
+#: milliseconds per policy step.
+SPEED_TARGETS = {"s_per_update": 1.1, "gflop_tolerance": 0.15, "share_of_peak": 0.25, "policy_step_ms": 3.0}
+
+
+def _speed_command(result: dict[str, Any], path: Path) -> str:
+    """The ``update_throughput.py`` command line that wrote ``result`` to ``path``, from the settings it recorded."""
+    settings = result["settings"]
+    sizes = ",".join(result["sizes"])
+    command = (
+        f"python benchmarks/update_throughput.py --sizes {sizes} --repeats {settings['repeats']} "
+        f"--warmup {settings['warmup']} --threads {settings['threads']} --policy-steps {settings['policy_steps']}"
+    )
+    if settings.get("device", "cpu") != "cpu":
+        command += f" --device {settings['device']}"
+    if not result["sizes"][result["headline_size"]].get("retain_cpu_memory", True):
+        command += " --default-allocator"
+    return f"{command} --json benchmarks/results/{path.name}"
+
+
+def _gflops(value: float) -> str:
+    """A GFLOP/s figure: whole numbers, one decimal below 10 (an emulated bf16 peak runs at about 1)."""
+    return f"{value:.0f}" if value >= 10 else f"{value:.1f}"
+
+
+def update_speed_files(results: Path = RESULTS) -> list[Path]:
+    """The ``update_throughput.py`` JSON files of full-size runs (not ``--tiny``) in ``results``, by name."""
+    return [
+        path for path in sorted(results.glob("update_throughput*.json")) if not json.loads(path.read_text()).get("tiny", False)
+    ]
+
+
+def update_speed_lines(results: Path = RESULTS) -> list[str]:
+    """The update speed per machine, one row per ``update_throughput.py`` JSON, and which targets each met; empty
+    where ``results`` holds none."""
+    files = update_speed_files(results)
+    if not files:
+        return []
+    targets = SPEED_TARGETS
+    rows, commands = [], []
+    for path in files:
+        result = json.loads(path.read_text())
+        machine = result["machine"]
+        headline = result["sizes"][result["headline_size"]]
+        reference_gflop = headline["reference"]["gflop_per_update"]
+        bf16 = headline["bf16_autocast"]
+        peak_key = "peak_bf16_matmul_gflops" if bf16 else "peak_fp32_matmul_gflops"
+        cpu = machine["cpu_model"]
+        details = [machine[key] for key in ("cpu_family_model", "cpu_capability") if machine.get(key)]
+        load = machine.get("load_average_at_start")
+        default = result["sizes"].get("default")
+        met = {
+            "s / update": result["s_per_update"] <= targets["s_per_update"],
+            "work": abs(result["gflop_per_update"] / reference_gflop - 1) <= targets["gflop_tolerance"],
+            "share of peak": result["achieved_gflops"] / result[peak_key] >= targets["share_of_peak"],
+            "policy step": result["policy_step_ms"] < targets["policy_step_ms"],
+        }
+        allocator = "" if headline.get("retain_cpu_memory", True) else ", glibc's default allocator"
+        default_cell = "-" if default is None else f"{default['s_per_update']:.2f}"
+        rows.append(
+            f"| `{path.name}` | {cpu}{' (' + ', '.join(details) + ')' if details else ''} | "
+            f"{result['settings']['threads']}{allocator} | {'-' if load is None else f'{load[0]:.1f}'} | "
+            f"{'bf16' if bf16 else 'fp32'} | {result['s_per_update']:.2f} | {result['s_per_update_fp32']:.2f} | "
+            f"{result['gflop_per_update']:.0f} | {_gflops(result['achieved_gflops'])} | "
+            f"{_gflops(result['peak_bf16_matmul_gflops'])} / {_gflops(result['peak_fp32_matmul_gflops'])} | "
+            f"{result['achieved_gflops'] / result[peak_key]:.0%} | "
+            f"{default_cell} | {result['policy_step_ms']:.2f} | "
+            f"{result['learn_env_steps_per_s']:.2f} | {sum(met.values())} of {len(met)} |"
+        )
+        commands.append(f"`{_speed_command(result, path)}`")
+    first = json.loads(files[0].read_text())
+    reference = first["sizes"][first["headline_size"]]["reference"]
+    return [
+        "### Update speed",
+        "",
+        "One update (world model, imagination, barrier, actor and critic) on a synthetic batch of 32 sequences x 50 "
+        "frames of 64x64x3 at the reference implementation's sizes (imagination horizon 30, deter 200, stoch 30, "
+        "hidden 200, CNN depth 32), through the agent's own `train_step`, and at the package defaults (horizon 15); "
+        f"the reference implementation took {reference['s_per_update']} s and {reference['gflop_per_update']:.0f} "
+        f"GFLOP per update ({reference['precision']}, {reference['threads']} threads). Seconds are medians of the "
+        'timed updates; the update runs in bf16 autocast where the CPU has AMX or AVX-512 BF16 (`precision="auto"`), '
+        "else in fp32; the share of peak is the achieved rate over the matmul peak of that precision, measured in the "
+        "same run (2048^3 matmuls; the bf16 peak on 512^3 where the CPU lacks fast bf16); load: the 1-minute load "
+        "average when the run started (2 cores: above 0.5 means other work "
+        f"shared them). Targets: at most {targets['s_per_update']} s per update at the reference sizes, its work "
+        f"within {targets['gflop_tolerance']:.0%} of the reference's, an achieved rate of at least "
+        f"{targets['share_of_peak']:.0%} of the matmul peak of its precision (the bf16 peak where it ran in bf16) and "
+        f"a policy step under "
+        f"{targets['policy_step_ms']:.0f} ms. The commands: {'; '.join(commands)}.",
+        "",
+        "| file | CPU | torch threads | load | precision | s / update | s / update, fp32 | GFLOP / update | "
+        "achieved GFLOP/s | matmul peak GFLOP/s, bf16 / fp32 | share of peak | s / update, default sizes | "
+        "policy step (ms) | `learn()` env steps/s | targets met |",
+        "| --- | --- | --- | ---: | --- |" + " ---: |" * 10,
+        *rows,
+        "",
+    ]
+
+
 def render(readme: Path = ROOT / "README.md", record: Path = RECORD) -> str:
     """The README's results section: the safety benchmark, whose per-task analyses and diagnostics are in
     ``record`` (:func:`render_record`)."""
@@ -1248,6 +1349,7 @@ def render(readme: Path = ROOT / "README.md", record: Path = RECORD) -> str:
     ]
     suite = safety_suite_lines(document=readme, record=record)
     lines += suite or ["No safety benchmark results yet: run `python benchmarks/safety_suite.py`.", ""]
+    lines += update_speed_lines()
     lines.append(END)
     return "\n".join(lines)
 

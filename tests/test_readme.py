@@ -766,3 +766,59 @@ def test_claim_overview_counts_verdicts_and_tests():
     assert "under 25 in 3" in sentence and "in 2 (of 3 where that test is defined)" in sentence
     assert sentence.endswith("2 passed both Cost Regret tests and the reward test together.")
     assert readme_results.claim_overview([(frontier, "does not hold")], cost_limit=10).startswith("Across the 1 comparison in")
+
+
+def _speed_result(s_per_update, bf16, achieved, retain=True, tiny=False, threads=2):
+    entry = {
+        "bf16_autocast": bf16,
+        "s_per_update": s_per_update,
+        "retain_cpu_memory": retain,
+        "reference": {"s_per_update": 9.05, "gflop_per_update": 564.0, "precision": "fp32", "threads": 2},
+    }
+    return {
+        "headline_size": "reference",
+        "tiny": tiny,
+        "s_per_update": s_per_update,
+        "s_per_update_fp32": 2 * s_per_update,
+        "gflop_per_update": 580.0,
+        "achieved_gflops": achieved,
+        "policy_step_ms": 0.6,
+        "peak_bf16_matmul_gflops": 1000.0 if bf16 else 1.2,
+        "peak_fp32_matmul_gflops": 60.0,
+        "learn_env_steps_per_s": 3.0,
+        "settings": {"repeats": 3, "warmup": 2, "policy_steps": 200, "threads": threads, "device": "cpu"},
+        "sizes": {"reference": entry, "default": {**entry, "s_per_update": 0.5 * s_per_update}},
+        "machine": {
+            "cpu_model": "AMD EPYC",
+            "cpu_family_model": "family 26 model 2",
+            "cpu_capability": "AVX512",
+            "load_average_at_start": [0.04, 0.1, 0.2],
+        },
+    }
+
+
+def test_update_speed_table_reads_each_full_size_json_and_counts_the_targets_met(tmp_path):
+    assert readme_results.update_speed_lines(tmp_path) == []
+    (tmp_path / "update_throughput_fast.json").write_text(json.dumps(_speed_result(1.0, True, 300.0)))
+    # fp32 on a CPU without fast bf16: the share of peak is against the fp32 peak, not the emulated bf16 one
+    (tmp_path / "update_throughput_slow.json").write_text(json.dumps(_speed_result(20.0, False, 12.0, retain=False)))
+    (tmp_path / "update_throughput_tiny.json").write_text(json.dumps(_speed_result(0.01, True, 1.0, tiny=True)))
+    lines = readme_results.update_speed_lines(tmp_path)
+    assert lines[0] == "### Update speed"
+    rows = [line for line in lines if line.startswith("| `")]
+    assert rows == [
+        "| `update_throughput_fast.json` | AMD EPYC (family 26 model 2, AVX512) | 2 | 0.0 | bf16 | 1.00 | 2.00 | 580 | "
+        "300 | 1000 / 60 | 30% | 0.50 | 0.60 | 3.00 | 4 of 4 |",
+        "| `update_throughput_slow.json` | AMD EPYC (family 26 model 2, AVX512) | 2, glibc's default allocator | 0.0 | "
+        "fp32 | 20.00 | 40.00 | 580 | 12 | 1.2 / 60 | 20% | 10.00 | 0.60 | 3.00 | 2 of 4 |",
+    ]
+    assert "--threads 2 --policy-steps 200 --json benchmarks/results/update_throughput_fast.json" in lines[2]
+    assert "--default-allocator --json benchmarks/results/update_throughput_slow.json" in lines[2]
+    assert "update_throughput_tiny.json" not in "\n".join(lines)
+
+
+def test_the_readme_shows_the_update_speed_of_the_committed_runs():
+    readme = readme_results.render()
+    assert "### Update speed" in readme
+    for path in readme_results.update_speed_files():
+        assert f"| `{path.name}` |" in readme
