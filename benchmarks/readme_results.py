@@ -1257,23 +1257,27 @@ def _gflops(value: float) -> str:
     return f"{value:.0f}" if value >= 10 else f"{value:.1f}"
 
 
+def _update_speed_results(results: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """The ``update_throughput.py`` JSON files of full-size runs (not ``--tiny``) in ``results`` with their contents,
+    by name."""
+    loaded = [(path, json.loads(path.read_text())) for path in sorted(results.glob("update_throughput*.json"))]
+    return [(path, result) for path, result in loaded if not result.get("tiny", False)]
+
+
 def update_speed_files(results: Path = RESULTS) -> list[Path]:
     """The ``update_throughput.py`` JSON files of full-size runs (not ``--tiny``) in ``results``, by name."""
-    return [
-        path for path in sorted(results.glob("update_throughput*.json")) if not json.loads(path.read_text()).get("tiny", False)
-    ]
+    return [path for path, _ in _update_speed_results(results)]
 
 
 def update_speed_lines(results: Path = RESULTS) -> list[str]:
     """The update speed per machine, one row per ``update_throughput.py`` JSON, and which targets each met; empty
     where ``results`` holds none."""
-    files = update_speed_files(results)
-    if not files:
+    loaded = _update_speed_results(results)
+    if not loaded:
         return []
     targets = SPEED_TARGETS
     rows, commands = [], []
-    for path in files:
-        result = json.loads(path.read_text())
+    for path, result in loaded:
         machine = result["machine"]
         headline = result["sizes"][result["headline_size"]]
         reference_gflop = headline["reference"]["gflop_per_update"]
@@ -1302,7 +1306,7 @@ def update_speed_lines(results: Path = RESULTS) -> list[str]:
             f"{result['learn_env_steps_per_s']:.2f} | {sum(met.values())} of {len(met)} |"
         )
         commands.append(f"`{_speed_command(result, path)}`")
-    first = json.loads(files[0].read_text())
+    first = loaded[0][1]
     reference = first["sizes"][first["headline_size"]]["reference"]
     return [
         "### Update speed",
