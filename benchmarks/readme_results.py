@@ -1132,6 +1132,7 @@ def train_log_lines(results: Path, task: str) -> list[str]:
 BALANCE_COLUMNS = (
     ("actor_objective", "J"),
     ("barrier_loss", "beta . L_b"),
+    ("barrier_weight", "its weight in the actor's loss (`1 + lambda` or `max(1, S)`)"),
     ("return_grad_norm", "actor gradient norm of -J"),
     ("barrier_grad_norm", "of the barrier term"),
     ("barrier_over_return", "barrier / return"),
@@ -1159,8 +1160,9 @@ def barrier_balance_lines(results: Path, task: str) -> list[str]:
             for entry in run["checkpoints"]:
                 by_step.setdefault(entry["num_timesteps"], []).append(entry)
         seeds = ", ".join(str(run["run_seed"]) for run in sorted(runs, key=lambda run: run["run_seed"]))
+        seeds = f"seed {seeds}" if len(runs) == 1 else f"seeds {seeds}"
         lines += [
-            f"How the actor's loss of the `{label}` runs (seeds {seeds}) weighed the return against the barrier: at "
+            f"How the actor's loss of the `{label}` runs ({seeds}) weighed the return against the barrier: at "
             f"each checkpoint, {runs[0]['batches']} replayed batches, imagined as an update does, nothing stepped; the "
             "norms of the gradients `-J` and the barrier term send into the actor's weights, the mean over runs "
             f"(`python benchmarks/barrier_balance.py`; the commands: "

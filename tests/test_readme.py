@@ -709,7 +709,7 @@ def test_barrier_balance_rows_average_each_checkpoint_step_over_the_runs_that_me
     columns = len(readme_results.BALANCE_COLUMNS)
     assert beta10[-2:] == ["| 5,000 | 2 | " + " | ".join(["1.5"] * columns) + " |",
                            "| 10,000 | 1 | " + " | ".join(["3"] * columns) + " |"]  # fmt: skip
-    assert any(line.startswith("How the actor's loss of the `other` runs (seeds 0)") for line in lines)
+    assert any(line.startswith("How the actor's loss of the `other` runs (seed 0)") for line in lines)
     assert not any("9" in line.split("|")[-2] for line in lines if line.startswith("| 5,000"))
     assert readme_results.barrier_balance_lines(tmp_path, "CarGoal1") == []
     # A file written before the safe-to-safe columns: they average over the runs that have them, or show a dash.
