@@ -1159,8 +1159,9 @@ def barrier_balance_lines(results: Path, task: str) -> list[str]:
         for run in runs:
             for entry in run["checkpoints"]:
                 by_step.setdefault(entry["num_timesteps"], []).append(entry)
-        seeds = ", ".join(str(run["run_seed"]) for run in sorted(runs, key=lambda run: run["run_seed"]))
-        seeds = f"seed {seeds}" if len(runs) == 1 else f"seeds {seeds}"
+        seeds = ("seed " if len(runs) == 1 else "seeds ") + ", ".join(
+            str(run["run_seed"]) for run in sorted(runs, key=lambda run: run["run_seed"])
+        )
         lines += [
             f"How the actor's loss of the `{label}` runs ({seeds}) weighed the return against the barrier: at "
             f"each checkpoint, {runs[0]['batches']} replayed batches, imagined as an update does, nothing stepped; the "
